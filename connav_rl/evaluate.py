@@ -1,0 +1,307 @@
+"""Evaluate a team policy on unseen maps: ``python -m connav_rl.evaluate checkpoint=<run dir>``.
+
+One deterministic episode per map (`connav_env.evaluation.evaluate`, all maps at once in
+one `VectorEnv`) and the paper's metrics (section IV-A): ``success_rate`` (the whole team
+in the zone without a collision), ``connectivity_rate`` (episodes whose communication
+graph stayed connected at every step), ``travel_time`` (mean duration in seconds of the
+successful episodes; null when none succeeds), plus ``collision_rate``,
+``timeout_rate`` and ``episodes`` (one row per map: seed, outcome, steps, time,
+connected, min lambda2, return). Options (Hydra overrides, typed by `EvalConfig`):
+
+* ``checkpoint=``: a run directory, a ``checkpoint.pt`` or ``policy.pt``; ``shipped``
+  (the packaged CPO+BC policy of the team size), ``expert`` (the shipped expert on every
+  robot) or ``scripted`` (the go-to-goal controller). See `connav_rl.policies`.
+* ``n_robots=``: team size (default: the run's; 4 for the built-in policies). A value
+  that differs from the run's is refused.
+* ``n_maps=`` (default 100), ``map_seed=`` (first seed of a fresh range of maps
+  ``map_seed .. map_seed + n_maps - 1``; default: the built-in split, ``split=test``).
+* ``max_cycles=``: episode length (default: the run's, else 300).
+* ``out=``: the JSON path (default ``eval.json``); the summary is also printed.
+* ``gif=path.gif``: also render the episode on map ``gif_map`` (default 0) of the range.
+* ``threads=``: torch threads (default 1).
+
+Besides the metrics the JSON records ``checkpoint``, ``policy`` (kind, file, algo, seed
+of the run), ``algo``, ``seed``, ``n_robots``, ``n_maps``, ``split`` (null for a fresh
+range), ``map_seed`` (first seed played), ``max_cycles``, ``env`` (the run's env
+options), ``wall_time_s`` (the episodes) and ``command``. An unknown option, a value of
+the wrong type or out of range, an unknown checkpoint or a team size that does not match
+it stops the command at start, in one line, with exit status 1.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import hydra
+import numpy as np
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig
+
+from connav_rl import configs
+from connav_rl.configs import ConfigError
+
+METRICS = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate")
+"""The summary metrics, in the order they are printed."""
+
+SPLITS = ("train", "test")
+"""Built-in map splits an evaluation may use (the ``random`` pool is for training)."""
+
+
+@dataclass
+class EvalConfig:
+    """Options of ``python -m connav_rl.evaluate`` (see the module docstring)."""
+
+    checkpoint: str = "shipped"
+    n_robots: int | None = None
+    n_maps: int = 100
+    map_seed: int | None = None
+    split: str = "test"
+    max_cycles: int | None = None
+    out: str | None = "eval.json"
+    gif: str | None = None
+    gif_map: int = 0
+    fps: float = 10.0
+    threads: int = 1
+
+
+def register() -> None:
+    """Register `EvalConfig` as ``evaluate_schema`` in Hydra's ConfigStore (idempotent)."""
+    ConfigStore.instance().store(name="evaluate_schema", node=EvalConfig)
+
+
+register()
+
+
+def validate_eval(cfg) -> None:
+    """Range checks of an `EvalConfig`.
+
+    Raises:
+        ConfigError: naming the first bad option.
+    """
+    if not str(cfg.checkpoint).strip():
+        raise ConfigError("checkpoint must name a run directory, a .pt file, shipped, expert or scripted")
+    if cfg.n_robots is not None and cfg.n_robots < 1:
+        raise ConfigError(f"n_robots must be >= 1, got {cfg.n_robots}")
+    if cfg.n_maps < 1:
+        raise ConfigError(f"n_maps must be >= 1, got {cfg.n_maps}")
+    if cfg.map_seed is not None and cfg.map_seed < 0:
+        raise ConfigError(f"map_seed must be >= 0, got {cfg.map_seed}")
+    if cfg.split not in SPLITS:
+        raise ConfigError(f"split must be one of {', '.join(SPLITS)}, got {cfg.split!r}")
+    if cfg.map_seed is None and cfg.n_maps > 100:
+        raise ConfigError(f"n_maps must be <= 100 on the built-in {cfg.split} split, got {cfg.n_maps} "
+                          f"(pass map_seed= for a larger fresh range)")
+    if cfg.max_cycles is not None and cfg.max_cycles < 1:
+        raise ConfigError(f"max_cycles must be >= 1, got {cfg.max_cycles}")
+    if not 0 <= cfg.gif_map < cfg.n_maps:
+        raise ConfigError(f"gif_map must be in [0, n_maps) = [0, {cfg.n_maps}), got {cfg.gif_map}")
+    if not cfg.fps > 0:
+        raise ConfigError(f"fps must be > 0, got {cfg.fps}")
+    if cfg.threads < 1:
+        raise ConfigError(f"threads must be >= 1, got {cfg.threads}")
+
+
+def map_range(split: str, map_seed: int | None, n_maps: int) -> dict:
+    """Keyword arguments of the env that select the evaluation maps."""
+    return {"split": split, "map_seed": map_seed, "n_maps": n_maps}
+
+
+def env_kwargs_for(policy, max_cycles: int | None = None) -> dict:
+    """The env options of an evaluation: the policy's run options, `max_cycles` overriding."""
+    kwargs = dict(policy.env_kwargs)
+    if max_cycles is not None:
+        kwargs["max_cycles"] = int(max_cycles)
+    return kwargs
+
+
+def run_evaluation(policy, maps: dict, env_kwargs: dict) -> tuple[dict, float]:
+    """`connav_env.evaluation.evaluate` of `policy` on `maps`; returns (result, wall seconds).
+
+    Raises:
+        ConfigError: the env rejects the options.
+    """
+    from connav_env.evaluation import evaluate
+
+    t0 = time.perf_counter()
+    try:
+        result = evaluate(policy, n_robots=policy.n_robots, **maps, **env_kwargs)
+    except ValueError as err:
+        raise ConfigError(f"env: {err}") from err
+    return result, time.perf_counter() - t0
+
+
+def build_report(result: dict, policy, maps: dict, env_kwargs: dict, wall: float,
+                 command: str | None = None) -> dict:
+    """The JSON document of one evaluation: metrics first, then what was evaluated where."""
+    from connav_env.config import EnvConfig
+
+    info = dict(policy.info)
+    return {
+        **{k: result[k] for k in METRICS},
+        "n_episodes": result["n_episodes"],
+        "checkpoint": info["checkpoint"],
+        "policy": info,
+        "algo": info.get("algo"),
+        "seed": info.get("seed"),
+        "n_robots": policy.n_robots,
+        "n_maps": maps["n_maps"],
+        "split": None if maps["map_seed"] is not None else maps["split"],
+        "map_seed": result["episodes"][0]["map_seed"],
+        "max_cycles": env_kwargs.get("max_cycles", EnvConfig.max_cycles),
+        "env": env_kwargs,
+        "wall_time_s": wall,
+        "command": command,
+        "episodes": result["episodes"],
+    }
+
+
+def to_json(obj) -> str:
+    """Strict JSON (NaN and infinities become null), indented."""
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(obj), indent=1, allow_nan=False) + "\n"
+
+
+def summary_line(report: dict) -> str:
+    """One line: what was evaluated where, and the metrics."""
+    first, n = report["map_seed"], report["n_maps"]
+    where = (f"{report['split']} split" if report["split"] else "fresh maps") + f", seeds {first}-{first + n - 1}"
+    tt = report["travel_time"]
+    travel = "n/a" if tt is None or (isinstance(tt, float) and math.isnan(tt)) else f"{tt:.2f} s"
+    return (f"{report['checkpoint']} ({report['policy']['kind']}), {report['n_robots']} robots, {n} maps "
+            f"({where}): success {report['success_rate']:.2f}, connectivity {report['connectivity_rate']:.2f}, "
+            f"travel time {travel}, collisions {report['collision_rate']:.2f}, timeouts "
+            f"{report['timeout_rate']:.2f} [{report['wall_time_s']:.1f} s]")
+
+
+def record_episode(policy, map_index: int = 0, split: str = "test", map_seed: int | None = None,
+                   n_maps: int | None = None, render: bool = False, size: int = 512,
+                   **env_kwargs) -> dict:
+    """Play one deterministic episode of `policy` on map `map_index` of a range, step by step.
+
+    The episode is the one `connav_env.evaluation.evaluate` plays on that map.
+
+    Args:
+        policy: a `connav_rl.policies.LoadedPolicy` (or anything with ``n_robots`` and a
+            numpy ``__call__``).
+        map_index: which map of the range.
+        split: built-in split, used when `map_seed` is None.
+        map_seed: first seed of a fresh range.
+        n_maps: maps in the range (default: the split's, or ``map_index + 1``).
+        render: also render a frame per step (`connav_env.render.render_frame`).
+        size: frame side in pixels.
+        **env_kwargs: further env options (e.g. ``max_cycles``).
+
+    Returns:
+        ``{"map_seed", "outcome" ("success" | "collision" | "timeout"), "steps", "dt",
+        "time" [T+1] s, "lambda2" [T+1], "connected" [T+1] bool, "positions" [T+1, N, 2],
+        "frames" (list of uint8 [H, W, 3], empty unless `render`)}``, index 0 being the
+        state after reset.
+    """
+    from connav_env.vector import VectorEnv
+
+    if n_maps is None and map_seed is not None:
+        n_maps = map_index + 1
+    venv = VectorEnv(1, n_robots=policy.n_robots, split=split, map_seed=map_seed, n_maps=n_maps,
+                     **env_kwargs)
+    obs, infos = venv.reset(seed=0, options={"map_index": np.array([map_index])})
+    lam, cost, pos, frames = [], [], [], []
+
+    def record(infos) -> None:
+        lam.append(float(infos["lambda2"][0]))
+        cost.append(float(infos["cost"][0]))
+        pos.append(infos["position"][0].copy())
+        if render:
+            from connav_env.render import render_frame
+
+            frames.append(render_frame(venv.mapset, map_index, pos[-1], venv.cfg, size=size))
+
+    record(infos)
+    while True:
+        obs, _, _, terminated, truncated, infos = venv.step(np.asarray(policy(obs), dtype=np.float64))
+        record(infos)
+        if terminated[0] or truncated[0]:
+            break
+    collided = bool(infos["collided"][0].any())
+    outcome = "collision" if collided else "success" if bool(infos["in_goal"][0].all()) else "timeout"
+    steps = len(lam) - 1
+    return {"map_seed": int(infos["map_seed"][0]), "outcome": outcome, "steps": steps,
+            "dt": venv.cfg.dt, "time": np.arange(steps + 1) * venv.cfg.dt, "lambda2": np.array(lam),
+            "connected": np.array(cost) == 0, "positions": np.stack(pos), "frames": frames}
+
+
+def save_episode_gif(policy, path: str | Path, fps: float = 10.0, **episode_kwargs) -> dict:
+    """Render one episode of `policy` (`record_episode` options) into a GIF; returns the episode."""
+    from connav_env.render import save_gif
+
+    episode = record_episode(policy, render=True, **episode_kwargs)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_gif(episode["frames"], path, fps=fps)
+    return episode
+
+
+def episode_line(episode: dict) -> str:
+    """One line describing a recorded episode."""
+    held = "yes" if episode["connected"].all() else f"no ({int((~episode['connected']).sum())} steps disconnected)"
+    return (f"map seed {episode['map_seed']}: {episode['outcome']} after {episode['steps']} steps "
+            f"({episode['steps'] * episode['dt']:.1f} s); connectivity held: {held}")
+
+
+def _command() -> str | None:
+    """The command line of the running Hydra job, for the record."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task)
+    except ValueError:  # not inside a Hydra job
+        return None
+    return " ".join(["python -m connav_rl.evaluate", *overrides])
+
+
+def run(cfg: DictConfig, output_dir: str | None = None) -> dict:
+    """Evaluate per `cfg` (an `EvalConfig`), write the JSON (and GIF) and print the summary.
+
+    Returns:
+        The report written to ``cfg.out``.
+    """
+    validate_eval(cfg)
+    from connav_rl import runlog
+    from connav_rl.policies import load_policy
+
+    runlog.set_threads(cfg.threads)
+    policy = load_policy(cfg.checkpoint, cfg.n_robots)
+    maps = map_range(cfg.split, cfg.map_seed, cfg.n_maps)
+    env_kwargs = env_kwargs_for(policy, cfg.max_cycles)
+    result, wall = run_evaluation(policy, maps, env_kwargs)
+    report = build_report(result, policy, maps, env_kwargs, wall, _command())
+    print(summary_line(report), flush=True)
+    if cfg.out:
+        out = Path(cfg.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(to_json(report))
+        print(f"wrote {out}")
+    if cfg.gif:
+        episode = save_episode_gif(policy, cfg.gif, fps=cfg.fps, map_index=cfg.gif_map, **maps, **env_kwargs)
+        print(f"{episode_line(episode)}; wrote {cfg.gif} ({len(episode['frames'])} frames)")
+    return report
+
+
+@hydra.main(version_base="1.3", config_path=configs.CONF_DIR, config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    """Hydra entry point (config errors become one line, see `configs.run_job`)."""
+    configs.run_job(run, cfg)
+
+
+if __name__ == "__main__":
+    configs.cli(main)

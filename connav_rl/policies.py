@@ -1,0 +1,292 @@
+"""Team policies as numpy callables, for evaluation, plots and GIFs: `load_policy(checkpoint, n_robots)`.
+
+A policy maps the observations ``float32[B, N, D]`` of a `connav_env.VectorEnv` to
+actions ``[B, N, 2]`` (the `connav_env.evaluation.Policy` contract); a trained one acts
+deterministically with its mean ``a_mean(o)`` (the environment shrinks it to v_max).
+``checkpoint`` names one of:
+
+* a run directory of ``python -m connav_rl.train``: its ``checkpoint.pt`` (always the
+  newest weights: it is written at every checkpoint and just before ``policy.pt``), else
+  its ``policy.pt``; ``config.yaml`` gives ``n_robots`` and the env options;
+* a ``checkpoint.pt`` (the actor is read from its ``loss`` state, the run's options from
+  its ``config``) or a ``policy.pt`` (the actor's state dict; options from a
+  ``config.yaml`` beside it, when there is one);
+* ``shipped``: the packaged policy of the team size, ``connav_rl/data/policy_n{N}.pt``
+  (a run's ``policy.pt``), with its provenance in ``policy_n{N}.json`` beside it
+  (``algo``, ``seed``, ``command``, and ``config``: the run's resolved config, whose
+  ``n_robots`` and ``env`` section are used like a run directory's);
+* ``expert``: the shipped single-robot expert pi_E (`connav_rl.expert.load_expert`)
+  driving every robot, blind to its teammates;
+* ``scripted``: the go-to-goal controller `connav_env.controllers.go_to_goal`.
+
+A keyword wins over a file of the same name; write ``./shipped`` for such a path.
+``n_robots`` is checked against the run's (or, for a bare ``policy.pt``, against the
+observation size the weights were built for); a mismatch is a `ConfigError` naming both.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from connav_env.config import EnvConfig
+from connav_rl.configs import ConfigError
+
+KEYWORDS = ("shipped", "expert", "scripted")
+"""Checkpoint names that are not paths."""
+
+DEFAULT_N_ROBOTS = 4
+"""Team size when neither the user nor the checkpoint gives one."""
+
+_ENV_FIELDS = frozenset(f.name for f in fields(EnvConfig)) - {"n_robots"}
+"""The run config's ``env`` keys that shape the task (physics, episode length); map options are dropped."""
+
+ACTOR_PREFIX = "actor_network."
+"""Prefix of the actor's entries in a training checkpoint's ``loss`` state dict."""
+
+
+@dataclass
+class LoadedPolicy:
+    """A deterministic team policy and what it was trained for.
+
+    Attributes:
+        act: observations ``[B, N, D]`` -> actions ``[B, N, 2]`` (numpy in, numpy out).
+        n_robots: the team size N it drives.
+        env_kwargs: `EnvConfig` fields of the run it came from (e.g. ``max_cycles``),
+            without ``n_robots`` and map options; empty for the built-in policies.
+        info: JSON-safe description: ``checkpoint`` (as given), ``kind`` (``run``,
+            ``checkpoint``, ``policy``, ``shipped``, ``expert``, ``scripted``), ``file``
+            (the weights read, or None), ``algo`` and ``seed`` (of the run, or None).
+    """
+
+    act: Callable[[np.ndarray], np.ndarray]
+    n_robots: int
+    env_kwargs: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.act(obs)
+
+
+def shipped_policy_path(n_robots: int) -> Path:
+    """Where the shipped policy of a team size lives (it may be absent)."""
+    from connav_rl.expert import shipped_path
+
+    return shipped_path(f"policy_n{n_robots}.pt")
+
+
+def shipped_team_sizes() -> list[int]:
+    """Team sizes with a shipped policy in this install."""
+    data = shipped_policy_path(DEFAULT_N_ROBOTS).parent
+    sizes = []
+    for path in data.glob("policy_n*.pt"):
+        digits = path.stem[len("policy_n"):]
+        if digits.isdigit():
+            sizes.append(int(digits))
+    return sorted(sizes)
+
+
+def env_options(run_config: dict | None) -> dict:
+    """The `EnvConfig` fields of a run config's ``env`` section (split and map range dropped)."""
+    env = (run_config or {}).get("env") or {}
+    return {k: v for k, v in env.items() if k in _ENV_FIELDS}
+
+
+def resolve_n_robots(requested: int | None, trained: int | None, source: str) -> int:
+    """The team size to evaluate: the checkpoint's, which `requested` must match.
+
+    Args:
+        requested: the user's ``n_robots`` (None: take the checkpoint's).
+        trained: the team size the checkpoint was trained for (None: unknown).
+        source: what the checkpoint is, for the error message.
+
+    Raises:
+        ConfigError: `requested` differs from `trained`.
+    """
+    if trained is None:
+        return DEFAULT_N_ROBOTS if requested is None else int(requested)
+    if requested is not None and int(requested) != int(trained):
+        raise ConfigError(f"n_robots={requested} does not match the checkpoint: {source} was trained "
+                          f"with n_robots={trained} (leave n_robots out or pass n_robots={trained})")
+    return int(trained)
+
+
+def n_robots_of_state_dict(state_dict: dict, n_beams: int) -> int | None:
+    """Team size an actor's weights were built for, from its observation scaler's size D.
+
+    D = n_beams + 2 + 2 + 2 (N - 1) (`connav_env.config.obs_layout`); None when the state
+    dict has no scaler.
+    """
+    for key, value in state_dict.items():
+        if key.endswith("scaler.scale") and getattr(value, "ndim", 0) == 1:
+            extra = int(value.shape[0]) - n_beams - 4
+            if extra >= 0 and extra % 2 == 0:
+                return extra // 2 + 1
+    return None
+
+
+def load_policy(checkpoint: str, n_robots: int | None = None) -> LoadedPolicy:
+    """Load a team policy by name or path (see the module docstring for what is accepted).
+
+    Args:
+        checkpoint: a run directory, a ``checkpoint.pt`` or ``policy.pt``, or one of
+            `KEYWORDS`.
+        n_robots: team size; None takes the checkpoint's (`DEFAULT_N_ROBOTS` for the
+            expert and the scripted controller).
+
+    Returns:
+        The `LoadedPolicy`.
+
+    Raises:
+        ConfigError: no such file or directory, no shipped policy for the team size, a
+            team size that does not match the checkpoint, or weights that do not fit.
+    """
+    checkpoint = str(checkpoint)
+    if checkpoint == "scripted":
+        return _scripted(resolve_n_robots(n_robots, None, checkpoint))
+    if checkpoint == "expert":
+        return _expert(resolve_n_robots(n_robots, None, checkpoint))
+    if checkpoint == "shipped":
+        return _shipped(resolve_n_robots(n_robots, None, checkpoint))
+    return _from_path(checkpoint, n_robots)
+
+
+def _scripted(n: int) -> LoadedPolicy:
+    from connav_env.controllers import go_to_goal
+
+    cfg = EnvConfig(n_robots=n)
+    return LoadedPolicy(lambda obs: go_to_goal(obs, cfg), n, {},
+                        _info("scripted", "scripted", None, "scripted", None))
+
+
+def _expert(n: int) -> LoadedPolicy:
+    from connav_rl.expert import load_expert, shipped_path
+
+    try:
+        expert = load_expert(None, EnvConfig(n_robots=n))
+    except FileNotFoundError as err:
+        raise ConfigError(f"checkpoint=expert: {err}") from err
+    return LoadedPolicy(_numpy_act(expert), n, {},
+                        _info("expert", "expert", shipped_path(), "expert", None))
+
+
+def _shipped(n: int) -> LoadedPolicy:
+    path = shipped_policy_path(n)
+    if not path.is_file():
+        sizes = shipped_team_sizes()
+        have = f"shipped team sizes: {', '.join(map(str, sizes))}" if sizes else "none is shipped yet"
+        raise ConfigError(f"checkpoint=shipped: no shipped policy for n_robots={n} ({path} is missing; "
+                          f"{have})")
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    run_config = meta.get("config") or {}
+    resolve_n_robots(n, run_config.get("n_robots"), f"{meta_path.name}")
+    state_dict = _load_weights(path)
+    algo = meta.get("algo") or (run_config.get("algo") or {}).get("name")
+    seed = meta.get("seed", run_config.get("seed"))
+    return _actor_policy(state_dict, n, run_config, path,
+                         _info("shipped", "shipped", path, algo, seed))
+
+
+def _from_path(checkpoint: str, requested: int | None) -> LoadedPolicy:
+    path = Path(checkpoint).expanduser()
+    if path.is_dir():
+        found = [path / name for name in ("checkpoint.pt", "policy.pt") if (path / name).is_file()]
+        if not found:
+            raise ConfigError(f"checkpoint: the directory {checkpoint} holds neither checkpoint.pt "
+                              f"nor policy.pt (is it a run directory of python -m connav_rl.train?)")
+        file = found[0]
+    elif path.is_file():
+        file = path
+    else:
+        raise ConfigError(f"checkpoint: no run directory or file at {checkpoint} "
+                          f"(or use one of {', '.join(KEYWORDS)})")
+    state = _load_weights(file)
+    is_checkpoint = isinstance(state.get("loss"), dict)  # else a policy.pt: the actor's state dict
+    kind = "run" if path.is_dir() else "checkpoint" if is_checkpoint else "policy"
+    if is_checkpoint:
+        run_config = state.get("config") or _config_beside(file)
+        state_dict = {k[len(ACTOR_PREFIX):]: v for k, v in state["loss"].items()
+                      if k.startswith(ACTOR_PREFIX)}
+        if not state_dict:
+            raise ConfigError(f"checkpoint: {file} holds no actor weights ({ACTOR_PREFIX}*)")
+    else:
+        run_config = _config_beside(file)
+        state_dict = state
+    trained = run_config.get("n_robots")
+    if trained is None:
+        n_beams = env_options(run_config).get("n_beams", EnvConfig.n_beams)
+        trained = n_robots_of_state_dict(state_dict, n_beams)
+    n = resolve_n_robots(requested, trained, checkpoint)
+    algo = (run_config.get("algo") or {}).get("name")
+    return _actor_policy(state_dict, n, run_config, file,
+                         _info(checkpoint, kind, file, algo, run_config.get("seed")))
+
+
+def _config_beside(file: Path) -> dict:
+    """The resolved ``config.yaml`` of the run directory holding `file` ({} if none)."""
+    path = file.parent / "config.yaml"
+    if not path.is_file():
+        return {}
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+
+
+def _load_weights(file: Path) -> dict:
+    import torch
+
+    try:
+        state = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is the same user error
+        raise ConfigError(f"checkpoint: cannot read {file} as weights saved by connav_rl "
+                          f"({type(err).__name__})") from err
+    if not isinstance(state, dict):
+        raise ConfigError(f"checkpoint: {file} holds a {type(state).__name__}, not a state dict")
+    return state
+
+
+def _actor_policy(state_dict: dict, n: int, run_config: dict, file: Path, info: dict) -> LoadedPolicy:
+    """Build the actor for `n` robots, load `state_dict` and wrap its mean net."""
+    from connav_rl.models import ModelConfig, make_actor, policy_net
+
+    env_kwargs = env_options(run_config)
+    try:
+        env_cfg = EnvConfig(n_robots=n, **env_kwargs)
+        model_cfg = ModelConfig(**run_config["model"]) if run_config.get("model") else None
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"checkpoint: the run config of {file} is not usable: {err}") from err
+    actor = make_actor(env_cfg, model_cfg)
+    try:
+        actor.load_state_dict(state_dict)
+    except (RuntimeError, KeyError) as err:
+        first = str(err).strip().splitlines()
+        detail = first[1].strip() if len(first) > 1 else first[0] if first else type(err).__name__
+        raise ConfigError(f"checkpoint: the weights in {file} do not fit a policy for n_robots={n} "
+                          f"({detail})") from err
+    net = policy_net(actor).eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return LoadedPolicy(_numpy_act(net), n, env_kwargs, info)
+
+
+def _numpy_act(module) -> Callable[[np.ndarray], np.ndarray]:
+    """``module`` (torch ``[*, D]`` -> ``[*, 2]``) as a numpy function, without autograd."""
+    import torch
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            out = module(torch.as_tensor(np.asarray(obs), dtype=torch.float32))
+        return out.numpy().astype(np.float64)
+
+    return act
+
+
+def _info(checkpoint: str, kind: str, file: Path | None, algo: str | None, seed) -> dict:
+    return {"checkpoint": checkpoint, "kind": kind, "file": None if file is None else str(file),
+            "algo": algo if algo is not None else (kind if kind in ("expert", "scripted") else None),
+            "seed": None if seed is None else int(seed)}

@@ -27,7 +27,8 @@ class EnvConfig:
         comm_range: R_c in metres; robots i, j are linked when ||p_i - p_j|| <= R_c (paper: 1.2).
         n_beams: lidar beams over 360 degrees, beam k at angle 2 pi k / n_beams (paper: 90).
         lidar_range: lidar maximum range in metres (our choice: 4.0).
-        goal_radius: target-zone radius R_g in metres (our choice: 0.8).
+        goal_radius: target-zone radius R_g in metres (our choice: 1.0; 0.8 until
+            session 2, see the README's "Task choices").
         r_goal: reward to every robot when the whole team is in the zone (paper: 100).
         r_collision: reward of a robot that collides (paper: -100).
         w_goal: weight of the progress reward w_g (paper: 10).
@@ -48,7 +49,7 @@ class EnvConfig:
     comm_range: float = 1.2
     n_beams: int = 90
     lidar_range: float = 4.0
-    goal_radius: float = 0.8
+    goal_radius: float = 1.0
     r_goal: float = 100.0
     r_collision: float = -100.0
     w_goal: float = 10.0

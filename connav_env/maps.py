@@ -19,7 +19,7 @@ Map parameters (our choices where the paper is silent; ranges come from `EnvConf
   ``min_obstacle_size..max_obstacle_size``; they lie inside the arena, may touch walls and
   each other, and keep ``GOAL_MARGIN`` off the goal zone;
 * goal: uniform over the points whose zone of radius ``goal_radius`` stays
-  ``GOAL_MARGIN`` off walls and obstacles (ten robots fit inside ``R_g - R_r = 0.62``);
+  ``GOAL_MARGIN`` off walls and obstacles (ten robots fit inside ``R_g - R_r = 0.82``);
 * starts: a random tree of robots, each within ``comm_range - LINK_SLACK`` of its
   parent (so the start graph is connected with slack), pairwise
   ``>= 2 R_r + START_MARGIN`` apart, ``>= R_r + START_MARGIN`` off walls and obstacles,

@@ -226,8 +226,9 @@ def test_whole_team_in_zone_gets_r_goal_and_terminates():
     np.testing.assert_array_equal(res.in_goal[0], True)
     np.testing.assert_array_equal(res.reward[0], 100.0)
     assert res.terminated[0] and not res.truncated[0]
-    # one robot just outside R_g - R_r = 0.62: progress rewards only, no termination
-    cfg, sim = _sim([_hand_map(goal + np.array([[0.3, 0.0], [0.0, 0.63]]), goal)])
+    # one robot just outside R_g - R_r (0.82 m): progress rewards only, no termination
+    inner = cfg.goal_radius - cfg.robot_radius
+    cfg, sim = _sim([_hand_map(goal + np.array([[0.3, 0.0], [0.0, inner + 0.01]]), goal)])
     res = _step1(sim, [[0.0, 0.0], [0.0, 0.0]])
     np.testing.assert_array_equal(res.in_goal[0], [True, False])
     np.testing.assert_array_equal(res.reward[0], 0.0)

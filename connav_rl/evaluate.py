@@ -276,11 +276,13 @@ def run(cfg: DictConfig, output_dir: str | None = None) -> dict:
         The report written to ``cfg.out``.
     """
     validate_eval(cfg)
+    from connav_rl.policies import load_policy, locate
+
+    found = locate(cfg.checkpoint, cfg.n_robots)  # a bad name fails before torch is imported
     from connav_rl import runlog
-    from connav_rl.policies import load_policy
 
     runlog.set_threads(cfg.threads)
-    policy = load_policy(cfg.checkpoint, cfg.n_robots)
+    policy = load_policy(found)
     maps = map_range(cfg.split, cfg.map_seed, cfg.n_maps)
     env_kwargs = env_kwargs_for(policy, cfg.max_cycles)
     result, wall = run_evaluation(policy, maps, env_kwargs)

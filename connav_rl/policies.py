@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -72,11 +73,14 @@ class LoadedPolicy:
         return self.act(obs)
 
 
+def data_path(name: str) -> Path:
+    """Path of a file shipped in ``connav_rl/data`` (without importing torch)."""
+    return Path(str(resources.files("connav_rl") / "data" / name))
+
+
 def shipped_policy_path(n_robots: int) -> Path:
     """Where the shipped policy of a team size lives (it may be absent)."""
-    from connav_rl.expert import shipped_path
-
-    return shipped_path(f"policy_n{n_robots}.pt")
+    return data_path(f"policy_n{n_robots}.pt")
 
 
 def shipped_team_sizes() -> list[int]:
@@ -129,30 +133,98 @@ def n_robots_of_state_dict(state_dict: dict, n_beams: int) -> int | None:
     return None
 
 
-def load_policy(checkpoint: str, n_robots: int | None = None) -> LoadedPolicy:
+@dataclass
+class Located:
+    """Where a checkpoint's weights are, found without torch (so that a bad name fails fast).
+
+    Attributes:
+        checkpoint: the name or path as given.
+        kind: ``run``, ``checkpoint``, ``policy`` (decided when the file is read), ``shipped``,
+            ``expert`` or ``scripted``.
+        file: the weights to read (None for ``scripted``).
+        n_robots: the team size to drive (checked against the run's config when there is one).
+        run_config: the run's resolved config as far as known without reading the weights
+            (``config.yaml`` beside the file, or the shipped JSON's ``config``).
+        meta: the shipped policy's provenance JSON ({} otherwise).
+    """
+
+    checkpoint: str
+    kind: str
+    file: Path | None
+    n_robots: int | None
+    run_config: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+
+def locate(checkpoint: str, n_robots: int | None = None) -> Located:
+    """Resolve `checkpoint` to a file and check `n_robots` against the run's config, without torch.
+
+    Raises:
+        ConfigError: no such file or directory, no shipped policy for the team size, or a team
+            size that does not match the run's ``config.yaml`` (a bare ``policy.pt`` or a
+            ``checkpoint.pt`` is checked when it is loaded).
+    """
+    checkpoint = str(checkpoint)
+    if checkpoint in ("scripted", "expert"):
+        file = None if checkpoint == "scripted" else data_path("expert.pt")
+        return Located(checkpoint, checkpoint, file, resolve_n_robots(n_robots, None, checkpoint))
+    if checkpoint == "shipped":
+        n = resolve_n_robots(n_robots, None, checkpoint)
+        path = shipped_policy_path(n)
+        if not path.is_file():
+            sizes = shipped_team_sizes()
+            have = f"shipped team sizes: {', '.join(map(str, sizes))}" if sizes else "none is shipped yet"
+            raise ConfigError(f"checkpoint=shipped: no shipped policy for n_robots={n} ({path} is missing; "
+                              f"{have})")
+        meta_path = path.with_suffix(".json")
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        run_config = meta.get("config") or {}
+        resolve_n_robots(n, run_config.get("n_robots"), meta_path.name)
+        return Located(checkpoint, "shipped", path, n, run_config, meta)
+    path = Path(checkpoint).expanduser()
+    if path.is_dir():
+        found = [path / name for name in ("checkpoint.pt", "policy.pt") if (path / name).is_file()]
+        if not found:
+            raise ConfigError(f"checkpoint: the directory {checkpoint} holds neither checkpoint.pt "
+                              f"nor policy.pt (is it a run directory of python -m connav_rl.train?)")
+        file = found[0]
+    elif path.is_file():
+        file = path
+    else:
+        raise ConfigError(f"checkpoint: no run directory or file at {checkpoint} "
+                          f"(or use one of {', '.join(KEYWORDS)})")
+    run_config = _config_beside(file)
+    trained = run_config.get("n_robots")
+    n = None if trained is None and n_robots is None else resolve_n_robots(n_robots, trained, checkpoint)
+    return Located(checkpoint, "run" if path.is_dir() else "file", file, n, run_config)
+
+
+def load_policy(checkpoint: str | Located, n_robots: int | None = None) -> LoadedPolicy:
     """Load a team policy by name or path (see the module docstring for what is accepted).
 
     Args:
-        checkpoint: a run directory, a ``checkpoint.pt`` or ``policy.pt``, or one of
-            `KEYWORDS`.
+        checkpoint: a run directory, a ``checkpoint.pt`` or ``policy.pt``, one of
+            `KEYWORDS`, or what `locate` returned.
         n_robots: team size; None takes the checkpoint's (`DEFAULT_N_ROBOTS` for the
-            expert and the scripted controller).
+            expert and the scripted controller). Ignored for a `Located`.
 
     Returns:
         The `LoadedPolicy`.
 
     Raises:
-        ConfigError: no such file or directory, no shipped policy for the team size, a
-            team size that does not match the checkpoint, or weights that do not fit.
+        ConfigError: as `locate`, or weights that do not fit the team size.
     """
-    checkpoint = str(checkpoint)
-    if checkpoint == "scripted":
-        return _scripted(resolve_n_robots(n_robots, None, checkpoint))
-    if checkpoint == "expert":
-        return _expert(resolve_n_robots(n_robots, None, checkpoint))
-    if checkpoint == "shipped":
-        return _shipped(resolve_n_robots(n_robots, None, checkpoint))
-    return _from_path(checkpoint, n_robots)
+    loc = checkpoint if isinstance(checkpoint, Located) else locate(checkpoint, n_robots)
+    if loc.kind == "scripted":
+        return _scripted(loc.n_robots)
+    if loc.kind == "expert":
+        return _expert(loc.n_robots)
+    if loc.kind == "shipped":
+        algo = loc.meta.get("algo") or (loc.run_config.get("algo") or {}).get("name")
+        seed = loc.meta.get("seed", loc.run_config.get("seed"))
+        return _actor_policy(_load_weights(loc.file), loc.n_robots, loc.run_config, loc.file,
+                             _info("shipped", "shipped", loc.file, algo, seed))
+    return _from_file(loc, n_robots)
 
 
 def _scripted(n: int) -> LoadedPolicy:
@@ -174,57 +246,28 @@ def _expert(n: int) -> LoadedPolicy:
                         _info("expert", "expert", shipped_path(), "expert", None))
 
 
-def _shipped(n: int) -> LoadedPolicy:
-    path = shipped_policy_path(n)
-    if not path.is_file():
-        sizes = shipped_team_sizes()
-        have = f"shipped team sizes: {', '.join(map(str, sizes))}" if sizes else "none is shipped yet"
-        raise ConfigError(f"checkpoint=shipped: no shipped policy for n_robots={n} ({path} is missing; "
-                          f"{have})")
-    meta_path = path.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    run_config = meta.get("config") or {}
-    resolve_n_robots(n, run_config.get("n_robots"), f"{meta_path.name}")
-    state_dict = _load_weights(path)
-    algo = meta.get("algo") or (run_config.get("algo") or {}).get("name")
-    seed = meta.get("seed", run_config.get("seed"))
-    return _actor_policy(state_dict, n, run_config, path,
-                         _info("shipped", "shipped", path, algo, seed))
-
-
-def _from_path(checkpoint: str, requested: int | None) -> LoadedPolicy:
-    path = Path(checkpoint).expanduser()
-    if path.is_dir():
-        found = [path / name for name in ("checkpoint.pt", "policy.pt") if (path / name).is_file()]
-        if not found:
-            raise ConfigError(f"checkpoint: the directory {checkpoint} holds neither checkpoint.pt "
-                              f"nor policy.pt (is it a run directory of python -m connav_rl.train?)")
-        file = found[0]
-    elif path.is_file():
-        file = path
-    else:
-        raise ConfigError(f"checkpoint: no run directory or file at {checkpoint} "
-                          f"(or use one of {', '.join(KEYWORDS)})")
-    state = _load_weights(file)
+def _from_file(loc: Located, requested: int | None) -> LoadedPolicy:
+    """A run directory's, a ``checkpoint.pt``'s or a ``policy.pt``'s actor."""
+    state = _load_weights(loc.file)
     is_checkpoint = isinstance(state.get("loss"), dict)  # else a policy.pt: the actor's state dict
-    kind = "run" if path.is_dir() else "checkpoint" if is_checkpoint else "policy"
+    kind = "run" if loc.kind == "run" else "checkpoint" if is_checkpoint else "policy"
+    run_config = loc.run_config
     if is_checkpoint:
-        run_config = state.get("config") or _config_beside(file)
+        run_config = state.get("config") or run_config
         state_dict = {k[len(ACTOR_PREFIX):]: v for k, v in state["loss"].items()
                       if k.startswith(ACTOR_PREFIX)}
         if not state_dict:
-            raise ConfigError(f"checkpoint: {file} holds no actor weights ({ACTOR_PREFIX}*)")
+            raise ConfigError(f"checkpoint: {loc.file} holds no actor weights ({ACTOR_PREFIX}*)")
     else:
-        run_config = _config_beside(file)
         state_dict = state
     trained = run_config.get("n_robots")
     if trained is None:
         n_beams = env_options(run_config).get("n_beams", EnvConfig.n_beams)
         trained = n_robots_of_state_dict(state_dict, n_beams)
-    n = resolve_n_robots(requested, trained, checkpoint)
+    n = resolve_n_robots(loc.n_robots if loc.n_robots is not None else requested, trained, loc.checkpoint)
     algo = (run_config.get("algo") or {}).get("name")
-    return _actor_policy(state_dict, n, run_config, file,
-                         _info(checkpoint, kind, file, algo, run_config.get("seed")))
+    return _actor_policy(state_dict, n, run_config, loc.file,
+                         _info(loc.checkpoint, kind, loc.file, algo, run_config.get("seed")))
 
 
 def _config_beside(file: Path) -> dict:

@@ -1,0 +1,178 @@
+"""``python -m connav_rl.plots``: curves from synthetic runs, lambda2 and GIF of an episode, the results table.
+
+The smoothing, the seed band and the table's mean +- std are checked against numbers
+worked out by hand; the figures are checked to be real PNG / GIF files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from connav_rl import plots
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _run(root: Path, algo: str, n: int, seed: int, reward, cost, frames_per_batch: int = 512,
+         constrained: bool = True, cost_limit: float = 0.1) -> Path:
+    path = root / f"{algo}_n{n}_s{seed}"
+    path.mkdir(parents=True)
+    cfg = {"n_robots": n, "seed": seed, "algo": {"name": algo, "constrained": constrained,
+                                                   "cost_limit": cost_limit}}
+    (path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+    rows = [{"update": i + 1, "frames": (i + 1) * frames_per_batch, "train/episode_reward": r,
+             "train/J_c": c, "train/episode_cost": c}
+            for i, (r, c) in enumerate(zip(reward, cost))]
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def _eval(root: Path, algo: str, n: int, seed, success: float, connectivity: float, travel,
+          n_maps: int = 100, map_seed: int = 100_000) -> Path:
+    path = root / f"{algo}_n{n}_s{seed}.json"
+    path.write_text(json.dumps({"algo": algo, "n_robots": n, "seed": seed, "success_rate": success,
+                                "connectivity_rate": connectivity, "travel_time": travel, "split": "test",
+                                "map_seed": map_seed, "n_maps": n_maps, "max_cycles": 300}))
+    return path
+
+
+def _error(argv) -> str:
+    with pytest.raises(SystemExit) as exc:
+        plots.main(argv)
+    assert isinstance(exc.value.code, str) and "\n" not in exc.value.code, exc.value.code
+    return exc.value.code
+
+
+def test_smooth_is_a_trailing_moving_average():
+    np.testing.assert_allclose(plots.smooth(np.array([1.0, 2.0, 3.0, 4.0]), 2), [1.0, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(plots.smooth(np.array([3.0, 0.0, 6.0]), 5), [3.0, 1.5, 3.0])
+    np.testing.assert_allclose(plots.smooth(np.array([1.0, 5.0]), 1), [1.0, 5.0])
+
+
+def test_seed_band_is_the_mean_and_population_std_over_runs_on_the_shared_frames(tmp_path):
+    a = plots.read_run(_run(tmp_path, "cpo_bc", 3, 0, [0.0, 2.0, 4.0, 6.0], [1, 1, 1, 1]))
+    b = plots.read_run(_run(tmp_path, "cpo_bc", 3, 1, [2.0, 2.0, 2.0], [1, 1, 1]))  # a shorter run
+    x, mean, std = plots.seed_band([a, b], "train/episode_reward", window=1)
+    np.testing.assert_array_equal(x, [512, 1024, 1536])
+    np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(std, [1.0, 0.0, 1.0])
+    x, mean, _ = plots.seed_band([a, b], "train/episode_reward", window=2)
+    np.testing.assert_allclose(mean, [(0 + 2) / 2, (1 + 2) / 2, (3 + 2) / 2])
+
+
+def test_rows_without_the_metric_are_skipped(tmp_path):
+    run = plots.read_run(_run(tmp_path, "cpo", 3, 0, [1.0, 2.0], [0.5, 0.5]))
+    run.rows[0].pop("train/episode_reward")
+    run.rows.append({"update": 3, "frames": 1536, "train/episode_reward": None})
+    x, y = plots.series(run.rows, "train/episode_reward")
+    np.testing.assert_array_equal(x, [1024])
+    np.testing.assert_array_equal(y, [2.0])
+
+
+def test_curves_command_writes_both_pngs_from_run_folders(tmp_path):
+    rng = np.random.default_rng(0)
+    for algo, constrained in (("cpo", True), ("trpo_bc", False), ("cpo_bc", True)):
+        for seed in range(3):
+            _run(tmp_path / "runs", algo, 3, seed, rng.normal(size=30).cumsum(), rng.random(30),
+                 constrained=constrained, cost_limit=0.1 if constrained else 5.0)
+    _run(tmp_path / "runs", "cpo_bc", 4, 0, [1.0, 2.0], [0.1, 0.1])  # filtered out by --n-robots
+    a, b = tmp_path / "fig" / "a.png", tmp_path / "fig" / "b.png"
+    plots.main(["curves", str(tmp_path / "runs"), "--n-robots", "3", "--smooth", "5",
+                "--out-reward", str(a), "--out-cost", str(b)])
+    for f in (a, b):
+        assert f.read_bytes()[:8] == PNG and f.stat().st_size > 5000
+    runs = [plots.read_run(d) for d in plots.find_run_dirs([tmp_path / "runs"])]
+    assert len(runs) == 10
+    assert plots.cost_thresholds([r for r in runs if r.n_robots == 3]) == [0.1]  # the constrained runs' d
+
+
+def test_curves_command_errors_are_one_line(tmp_path):
+    assert _error(["curves", str(tmp_path / "nothing")]).startswith("error: no such run directory")
+    (tmp_path / "empty").mkdir()
+    assert "holds no run directory" in _error(["curves", str(tmp_path / "empty")])
+    _run(tmp_path / "runs", "cpo", 3, 0, [1.0], [0.0])
+    assert "no run left" in _error(["curves", str(tmp_path / "runs"), "--n-robots", "5"])
+    assert "no train/foo" in _error(["curves", str(tmp_path / "runs"), "--reward-key", "train/foo",
+                                     "--out-reward", str(tmp_path / "a.png"), "--out-cost", str(tmp_path / "b.png")])
+    assert _error(["bogus"]).startswith("error: python -m connav_rl.plots: argument command")
+
+
+def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path):
+    out = tmp_path / "fig5c.png"
+    plots.main(["lambda2", "scripted", "expert", "--n-robots", "3", "--map-index", "2",
+                "--max-cycles", "40", "--out", str(out)])
+    assert out.read_bytes()[:8] == PNG
+    assert "--labels: 3 labels for 2 checkpoints" in _error(
+        ["lambda2", "scripted", "expert", "--labels", "a", "b", "c", "--out", str(tmp_path / "x.png")])
+    assert "no run directory or file at nope" in _error(["lambda2", "nope", "--out", str(tmp_path / "x.png")])
+
+
+def test_gif_command_renders_one_episode(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "ep.gif"
+    plots.main(["gif", "scripted", "--n-robots", "3", "--map-seed", "777", "--max-cycles", "12",
+                "--size", "128", "--out", str(out)])
+    with Image.open(out) as im:
+        assert im.size == (128, 128) and 2 <= im.n_frames <= 13
+
+
+def test_table_mean_and_std_against_a_hand_computation(tmp_path):
+    files = [
+        _eval(tmp_path, "cpo_bc", 4, 0, 0.8, 0.70, 9.0),
+        _eval(tmp_path, "cpo_bc", 4, 1, 0.9, 0.80, 11.0),
+        _eval(tmp_path, "cpo_bc", 4, 2, 1.0, 0.75, None),  # no success: left out of the travel time
+        _eval(tmp_path, "trpo_bc", 3, 0, 0.5, 0.25, 7.5),
+        _eval(tmp_path, "scripted", 4, None, 0.96, 0.87, 8.4),
+    ]
+    agg = plots.aggregate(plots.read_evals(files))
+    cell = agg[("cpo_bc", 4)]
+    # by hand: mean(0.8, 0.9, 1.0) = 0.9, population std = sqrt((0.01 + 0 + 0.01) / 3) = 0.08165
+    assert cell["success_rate"].mean == pytest.approx(0.9)
+    assert cell["success_rate"].std == pytest.approx(0.0816497, abs=1e-6)
+    assert cell["connectivity_rate"].std == pytest.approx(0.0408248, abs=1e-6)  # sqrt(0.005 / 3)
+    assert (cell["travel_time"].mean, cell["travel_time"].std, cell["travel_time"].n) == (10.0, 1.0, 2)
+    table = plots.format_table(agg)
+    lines = table.splitlines()
+    assert lines[0].startswith("| approach | source | N=3 success | N=3 connectivity | N=3 travel time (s) |")
+    row = next(ln for ln in lines if ln.startswith("| CPO+BC | ours |"))
+    assert "| 0.90 ± 0.08 | 0.75 ± 0.04 | 10.00 ± 1.00 |" in row and row.endswith("| 0/3/0 |")
+    paper = next(ln for ln in lines if ln.startswith("| CPO+BC | paper |"))
+    assert "| 0.87 | 0.73 | 7.28 | 0.88 | 0.77 | 8.70 | 0.82 | 0.71 | 9.16 |" in paper
+    trpo = next(ln for ln in lines if ln.startswith("| TRPO+BC | ours |"))
+    assert "| 0.50 | 0.25 | 7.50 | – |" in trpo  # one seed: the mean alone
+    ordered = [ln.split("|")[1].strip() for ln in lines[2:]]
+    assert ordered.index("CPO") < ordered.index("TRPO+BC") < ordered.index("CPO+BC") < ordered.index(
+        "scripted go-to-goal")
+    assert "| scripted go-to-goal | reference | – | – | – | 0.96 | 0.87 | 8.40 |" in table
+
+
+def test_table_goes_between_the_markers_of_a_file(tmp_path):
+    files = [_eval(tmp_path, "cpo", 3, 0, 0.1, 0.9, 12.0)]
+    doc = tmp_path / "RESULTS.md"
+    doc.write_text("# Results\n\nintro\n<!-- results-table:begin -->\nold\n<!-- results-table:end -->\ntail\n")
+    plots.main(["table", *map(str, files), "--into", str(doc)])
+    text = doc.read_text()
+    assert text.startswith("# Results\n\nintro\n<!-- results-table:begin -->\n| approach |")
+    assert text.endswith("<!-- results-table:end -->\ntail\n") and "old" not in text
+    assert "1 evaluations on the same 100 test maps (seeds 100000-100099" in text
+    plots.main(["table", *map(str, files), "--into", str(doc)])
+    assert doc.read_text() == text  # idempotent
+    doc.write_text("no markers\n")
+    assert "markers" in _error(["table", *map(str, files), "--into", str(doc)])
+
+
+def test_table_refuses_duplicates_and_mixed_maps(tmp_path):
+    a = _eval(tmp_path, "cpo", 3, 0, 0.1, 0.9, 12.0)
+    (tmp_path / "copy").mkdir()
+    b = _eval(tmp_path / "copy", "cpo", 3, 0, 0.2, 0.9, 12.0)
+    assert "both evaluate cpo with 3 robots, seed 0" in _error(["table", str(a), str(b)])
+    c = _eval(tmp_path, "cpo", 3, 1, 0.1, 0.9, 12.0, n_maps=10)
+    assert "different maps" in _error(["table", str(a), str(c)])
+    (tmp_path / "bad.json").write_text("{}")
+    assert "not an evaluation JSON" in _error(["table", str(tmp_path / "bad.json")])

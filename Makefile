@@ -28,4 +28,50 @@ bench: install ## benchmarks: print a table and write bench/results.json
 demo: install ## animated GIF of a scripted team: docs/demo.gif
 	$(BIN)/python -m connav_env.demo --out docs/demo.gif
 
-.PHONY: help install test lint bench demo
+# ---- results (docs/RESULTS.md): finished training runs live in $(RUNS_DIR)/<algo>_n<N>_s<seed>/
+# (a run directory of python -m connav_rl.train with its policy.pt; see docs/RESULTS.md for the
+# training commands). `make results` trains nothing: it evaluates every finished run on the 100
+# test maps into $(EVAL_DIR)/<run>.json (again only when the run, the env or the evaluator changed),
+# the reference policies into $(EVAL_DIR)/reference/, and regenerates the table in $(RESULTS_MD),
+# Fig. 5a/b (runs of CURVES_N robots), Fig. 5c and the GIF (seed SHOW_SEED, SHOW_N robots).
+RUNS_DIR ?= results/runs
+EVAL_DIR ?= results/eval
+FIG_DIR ?= docs/results
+RESULTS_MD ?= docs/RESULTS.md
+CURVES_N ?= 3
+SHOW_N ?= 4
+SHOW_SEED ?= 0
+SHOW_MAP ?= 0
+RUNS := $(patsubst $(RUNS_DIR)/%/policy.pt,%,$(wildcard $(RUNS_DIR)/*/policy.pt))
+RUN_EVALS := $(RUNS:%=$(EVAL_DIR)/%.json)
+REF_EVALS := $(foreach p,scripted expert,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
+EVAL_DEPS := $(wildcard connav_env/*.py) connav_rl/evaluate.py connav_rl/policies.py connav_rl/models.py
+CURVE_RUNS := $(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/metrics.jsonl)
+SHOW_CPO_BC := $(RUNS_DIR)/cpo_bc_n$(SHOW_N)_s$(SHOW_SEED)
+SHOW_TRPO_BC := $(RUNS_DIR)/trpo_bc_n$(SHOW_N)_s$(SHOW_SEED)
+
+$(RUN_EVALS): $(EVAL_DIR)/%.json: $(RUNS_DIR)/%/policy.pt $(EVAL_DEPS) | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(RUNS_DIR)/$* out=$@
+
+$(EVAL_DIR)/reference/%.json: $(EVAL_DEPS) connav_rl/data/expert.pt | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(firstword $(subst _n, ,$*)) n_robots=$(lastword $(subst _n, ,$*)) out=$@
+
+results: install $(RUN_EVALS) $(REF_EVALS) ## evaluate results/runs/*; table, Fig. 5a-c, GIF (docs/RESULTS.md)
+	$(BIN)/python -m connav_rl.plots table $(RUN_EVALS) $(REF_EVALS) --into $(RESULTS_MD)
+ifneq ($(CURVE_RUNS),)
+	$(BIN)/python -m connav_rl.plots curves $(RUNS_DIR) --n-robots $(CURVES_N) --out-reward $(FIG_DIR)/fig5a_reward.png --out-cost $(FIG_DIR)/fig5b_constraint.png
+else
+	@echo "skipped Fig. 5a/b: no run of $(CURVES_N) robots under $(RUNS_DIR)"
+endif
+ifneq ($(wildcard $(SHOW_CPO_BC)/policy.pt),)
+ifneq ($(wildcard $(SHOW_TRPO_BC)/policy.pt),)
+	$(BIN)/python -m connav_rl.plots lambda2 $(SHOW_CPO_BC) $(SHOW_TRPO_BC) --map-index $(SHOW_MAP) --out $(FIG_DIR)/fig5c_lambda2.png
+else
+	@echo "skipped Fig. 5c: no finished run $(SHOW_TRPO_BC)"
+endif
+	$(BIN)/python -m connav_rl.plots gif $(SHOW_CPO_BC) --map-index $(SHOW_MAP) --out $(FIG_DIR)/episode.gif
+else
+	@echo "skipped Fig. 5c and the GIF: no finished run $(SHOW_CPO_BC)"
+endif
+
+.PHONY: help install test lint bench demo results

@@ -23,7 +23,8 @@ connected, min lambda2, return). Options (Hydra overrides, typed by `EvalConfig`
 Besides the metrics the JSON records ``checkpoint``, ``policy`` (kind, file, algo, seed
 of the run), ``algo``, ``seed``, ``n_robots``, ``n_maps``, ``split`` (null for a fresh
 range), ``map_seed`` (first seed played), ``max_cycles``, ``env`` (the run's env
-options), ``wall_time_s`` (the episodes) and ``command``. An unknown option, a value of
+options), ``env_config`` (every constant of the evaluation env, e.g. the goal radius),
+``wall_time_s`` (the episodes) and ``command``. An unknown option, a value of
 the wrong type or out of range, an unknown checkpoint or a team size that does not match
 it stops the command at start, in one line, with exit status 1.
 """
@@ -33,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import hydra
@@ -153,6 +154,7 @@ def build_report(result: dict, policy, maps: dict, env_kwargs: dict, wall: float
         "map_seed": result["episodes"][0]["map_seed"],
         "max_cycles": env_kwargs.get("max_cycles", EnvConfig.max_cycles),
         "env": env_kwargs,
+        "env_config": asdict(EnvConfig(n_robots=policy.n_robots, **env_kwargs)),
         "wall_time_s": wall,
         "command": command,
         "episodes": result["episodes"],

@@ -32,7 +32,7 @@ from connav_rl.configs import ConfigError
 REPO = Path(__file__).resolve().parents[2]
 KEYS = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate", "episodes",
         "checkpoint", "policy", "algo", "seed", "n_robots", "n_maps", "split", "map_seed", "max_cycles",
-        "wall_time_s", "command")
+        "wall_time_s", "command", "env_config")
 EPISODE_KEYS = {"map_seed", "outcome", "steps", "time", "connected", "min_lambda2", "return"}
 SHORT = 20
 """Episode cut of the trained-policy cases (steps)."""

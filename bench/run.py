@@ -119,6 +119,9 @@ def main(argv: list[str] | None = None) -> None:
         pass
     else:
         results.update(bench_rl(args.repeats, quick=args.quick))
+    from bench.bench_deploy import deploy_rows  # the robot runtime, when onnxruntime is installed
+
+    results.update(deploy_rows(quick=args.quick))
     rows = [
         ("VectorEnv B=256 N=4 random, robot-steps/s", results["vector_B256_N4_random"]["robot_steps_per_s"]),
         ("VectorEnv B=16 N=4 train, robot-steps/s", results["vector_B16_N4_train"]["robot_steps_per_s"]),
@@ -128,6 +131,7 @@ def main(argv: list[str] | None = None) -> None:
         ("import (cached), s", results["import"]["cached_s"]),
     ]
     rows += [(k, v) for k, v in results.get("rl_rows", [])]
+    rows += [(k, v) for k, v in results.get("deploy_rows", [])]
     width = max(len(r[0]) for r in rows)
     print(f"{f'benchmark (median of {args.repeats})':<{width}}  value")
     for name, value in rows:

@@ -17,3 +17,15 @@ hydra:
     subdir: .
   job:
     chdir: false
+  help:
+    app_name: connav_rl.evaluate
+    template: |-
+      python -m connav_rl.evaluate [option=value ...]: one deterministic episode per map, the paper's
+      success rate, connectivity rate and travel time, written as JSON (docs: connav_rl/evaluate.py).
+
+      checkpoint: a run directory, checkpoint.pt, policy.pt, shipped, expert or scripted
+      n_robots: team size (default: the run's; 4 for shipped, expert, scripted)
+      n_maps, map_seed: the maps map_seed .. map_seed+n_maps-1 (default: the test split)
+
+      == Options and defaults ==
+      $CONFIG

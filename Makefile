@@ -28,6 +28,9 @@ bench: install ## benchmarks: print a table and write bench/results.json
 demo: install ## animated GIF of a scripted team: docs/demo.gif
 	$(BIN)/python -m connav_env.demo --out docs/demo.gif
 
+sweep: install ## train the jobs of results/sweep_jobs.txt into results/runs/ (JOBS=2 at a time; resumable)
+	JOBS=$(or $(JOBS),2) PYTHON=$(BIN)/python results/sweep.sh
+
 # ---- results (docs/RESULTS.md): finished training runs live in $(RUNS_DIR)/<algo>_n<N>_s<seed>/
 # (a run directory of python -m connav_rl.train with its policy.pt; see docs/RESULTS.md for the
 # training commands). `make results` trains nothing: it evaluates every finished run on the 100
@@ -74,4 +77,4 @@ else
 	@echo "skipped Fig. 5c and the GIF: no finished run $(SHOW_CPO_BC)"
 endif
 
-.PHONY: help install test lint bench demo results
+.PHONY: help install test lint bench demo sweep results

@@ -82,7 +82,11 @@ class ExpertConfig:
 class AlgoConfig:
     """One of the paper's algorithms (section IV-A): ``cpo``, ``trpo_bc`` or ``cpo_bc``.
 
-    Defaults are Table II of the paper.
+    Defaults are Table II of the paper except two choices measured here (README,
+    "Deviations from the paper"): GAE(0.95) advantages instead of Algorithm 1's one-step
+    TD (``advantage=td0`` restores it), and the BC weight of the ``*_bc`` algorithms,
+    lambda_e = 1.0 instead of 0.1, because our advantages are standardised (the paper does
+    not say how its advantages are scaled, which sets what lambda_e means).
 
     Attributes:
         name: the algorithm's name (set by the ``algo`` group's file).
@@ -109,7 +113,7 @@ class AlgoConfig:
 
     name: str = "cpo_bc"
     constrained: bool = True
-    lambda_e: float = 0.1
+    lambda_e: float = 1.0
     frames_per_batch: int = 2048
     max_kl: float = 0.01
     cost_limit: float = 0.1
@@ -119,7 +123,7 @@ class AlgoConfig:
     critic_iters: int = 20
     damping: float = 0.1
     cg_iters: int = 10
-    advantage: str = "td0"
+    advantage: str = "gae"
     gae_lambda: float = 0.95
     fvp_subsample: int = 5
     fisher: str = "auto"

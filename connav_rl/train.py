@@ -117,7 +117,11 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
                 "bc_mse": "bc_mse", "loss_bc": "loss_bc", "episode_cost": "J_c",
                 "constraint_violation": "constraint_violation", "entropy": "entropy",
                 "step_accepted": "step_accepted", "loss_critic_fitted": "loss_critic_fitted",
-                "loss_cost_critic_fitted": "loss_cost_critic_fitted"}
+                "loss_cost_critic_fitted": "loss_cost_critic_fitted", "q": "q", "r": "r", "s": "s",
+                "expected_improvement": "expected_improvement",
+                "surrogate_improvement": "surrogate_improvement",
+                "cost_surrogate_change": "cost_surrogate_change",
+                "predicted_cost_change": "predicted_cost_change"}
 """`CPOLoss.update` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
 batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean cost of the
 episodes that ended."""

@@ -846,7 +846,8 @@ class CPOLoss(LossModule):
             ``lambda``, ``nu``, ``q``, ``r``, ``s``, ``kl`` (the measured mean KL after
             the step, 0 when rejected), ``step_accepted``, ``step_fraction``,
             ``backtracks``, ``surrogate_improvement``, ``cost_surrogate_change``,
-            ``expected_improvement``, ``predicted_kl``, when fitted
+            ``expected_improvement``, ``predicted_kl``, ``predicted_cost_change`` (``b.x``
+            of the step before the line search), when fitted
             ``loss_critic_fitted`` / ``loss_cost_critic_fitted``, and the wall times in
             seconds of each phase: ``time_advantages``, ``time_gradients`` (g, b and the
             Fisher product's factors or graph), ``time_cpo_step`` (the two CG solves),
@@ -942,7 +943,9 @@ class CPOLoss(LossModule):
             "kl": result.kl, "cpo_case": int(case), "lambda": info["lam"], "nu": info["nu"],
             "q": info["q"], "r": info["r"], "s": info["s"],
             "expected_improvement": info["expected_improvement"],
-            "predicted_kl": info["predicted_kl"], "step_accepted": result.accepted,
+            "predicted_kl": info["predicted_kl"],
+            "predicted_cost_change": info.get("predicted_cost_change", 0.0),
+            "step_accepted": result.accepted,
             "step_fraction": result.step_fraction, "backtracks": result.backtracks,
             "surrogate_improvement": result.surrogate - totals["objective"],
         })

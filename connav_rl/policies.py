@@ -270,6 +270,22 @@ def _from_file(loc: Located, requested: int | None) -> LoadedPolicy:
                          _info(loc.checkpoint, kind, loc.file, algo, run_config.get("seed")))
 
 
+def recorded_env(file: Path) -> dict:
+    """The env constants a run recorded beside `file` (``env_config.json``; {} if none).
+
+    Runs record every `EnvConfig` field, so they are evaluated on their own task even after
+    a default changes (``config.yaml`` holds only the options that were set).
+    """
+    path = file.parent / "env_config.json"
+    if not path.is_file():
+        return {}
+    try:
+        recorded = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"checkpoint: cannot read {path} ({err})") from err
+    return {k: v for k, v in recorded.items() if k in _ENV_FIELDS}
+
+
 def _config_beside(file: Path) -> dict:
     """The resolved ``config.yaml`` of the run directory holding `file` ({} if none)."""
     path = file.parent / "config.yaml"
@@ -297,7 +313,7 @@ def _actor_policy(state_dict: dict, n: int, run_config: dict, file: Path, info: 
     """Build the actor for `n` robots, load `state_dict` and wrap its mean net."""
     from connav_rl.models import ModelConfig, make_actor, policy_net
 
-    env_kwargs = env_options(run_config)
+    env_kwargs = {**recorded_env(file), **env_options(run_config)}
     try:
         env_cfg = EnvConfig(n_robots=n, **env_kwargs)
         model_cfg = ModelConfig(**run_config["model"]) if run_config.get("model") else None

@@ -26,6 +26,7 @@ line (`connav_rl.configs.cli`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -109,6 +110,9 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
                 f"expert.pt>, made by python -m connav_rl.train_expert)") from err
     return env, loss, expert
 
+
+ENV_CONFIG_FILE = "env_config.json"
+"""The run directory's record of the full `connav_env.EnvConfig` the run trained on."""
 
 RESUME_MUST_MATCH = ("n_robots", "algo", "env")
 """Options a resumed run must share with the checkpoint's run (they shape the networks or the task)."""
@@ -196,6 +200,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         metrics_path.unlink()  # a re-run in the same directory starts a fresh file
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    # every env constant of the task, so a later change of a default cannot silently change it
+    (run_dir / ENV_CONFIG_FILE).write_text(json.dumps(dataclasses.asdict(env.cfg), indent=1) + "\n")
     logger = runlog.make_logger(cfg.logger, run_dir, exp_name=f"{cfg.algo.name}_n{cfg.n_robots}_s{cfg.seed}",
                                 config=resolved, run_id=logger_id)
 

@@ -210,3 +210,24 @@ def test_bad_inputs_fail_in_one_line(overrides, message, run_dir, tmp_path):
     assert len(lines) == 1, proc.stderr
     assert re.match(message, lines[0]), lines[0]
     assert not list(tmp_path.iterdir())
+
+
+def test_a_run_is_evaluated_on_the_env_constants_it_recorded(run_dir, tmp_path):
+    """``env_config.json`` (written by the trainer) wins over today's defaults."""
+    import dataclasses
+    import json
+
+    copy = tmp_path / "run"
+    copy.mkdir()
+    for name in ("policy.pt", "config.yaml"):
+        (copy / name).write_bytes((run_dir / name).read_bytes())
+    recorded = dataclasses.asdict(EnvConfig(n_robots=3, goal_radius=0.8, max_cycles=SHORT))
+    (copy / "env_config.json").write_text(json.dumps(recorded))
+    loaded = policies.load_policy(str(copy))
+    assert loaded.env_kwargs["goal_radius"] == 0.8 != EnvConfig.goal_radius
+    report = ev.run(_cfg(checkpoint=str(copy), n_maps=2))
+    assert report["env_config"]["goal_radius"] == 0.8
+    assert report["env_config"]["max_cycles"] == 300  # the run config's env section wins
+    (copy / "env_config.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="env_config.json"):
+        policies.load_policy(str(copy))

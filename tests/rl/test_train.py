@@ -8,6 +8,7 @@ so the tests do not depend on the shipped weights.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -85,6 +86,9 @@ def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> lis
     assert "${" not in text  # resolved
     cfg = OmegaConf.create(text)
     assert (cfg.algo.name, cfg.seed, cfg.n_robots) == (algo, seed, 4)
+    recorded = json.loads((run_dir / "env_config.json").read_text())  # every env constant
+    assert recorded == dataclasses.asdict(EnvConfig(n_robots=4, **{k: v for k, v in cfg.env.items()
+                                                                    if k != "split"}))
     rows = _rows(run_dir)
     assert [r["update"] for r in rows] == list(range(1, updates + 1))
     assert [r["frames"] for r in rows] == [FPB * u for u in range(1, updates + 1)]

@@ -23,7 +23,7 @@ The export is checked before it is written: onnxruntime runs it on random observ
 
 Examples::
 
-    python -m connav_rl.export results/train/cpo_bc_n4_s0             # -> .../policy.onnx
+    python -m connav_rl.export results/runs/cpo_bc_n3_s0              # -> .../policy.onnx
     python -m connav_rl.export shipped --n-robots 3 --out policy_n3.onnx
 
 Needs the ``rl`` and ``export`` extras (torch; onnx and onnxscript for torch's

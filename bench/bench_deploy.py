@@ -86,7 +86,8 @@ def bench_deploy(policy: str | Path | None = None, calls: int = 5000) -> dict:
     """Time the runtime's steps on scans of 400 and 1600 readings.
 
     Args:
-        policy: an exported ``.onnx`` (None: export an untrained actor first).
+        policy: an exported ``.onnx`` for a team of `N_ROBOTS` (None: export an untrained
+            actor first).
         calls: timed calls per row (after 200 warm-up calls).
 
     Returns:
@@ -133,6 +134,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--calls", type=int, default=5000)
     parser.add_argument("--json", default=DEFAULT_JSON, help="write the result to this file")
     args = parser.parse_args(argv)
+    if args.calls < 1:
+        parser.error(f"--calls must be >= 1, got {args.calls}")
     res = bench_deploy(args.policy, args.calls)
     width = max(len(name) for name in res["rows"])
     print(f"{'connav_env.deploy, N = 4 (' + str(args.calls) + ' calls)':<{width}}  median us     p90     p99")

@@ -67,7 +67,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -344,12 +344,12 @@ def scan_to_lidar(scan, yaw: float, n_beams: int, lidar_range: float, method: st
 
     Raises:
         ValueError: a bad scan (see `as_scan`; too few readings, not 360 degrees), a
-            non-finite yaw or an unknown method.
+            non-finite or non-numeric yaw or laser_yaw, or an unknown method.
     """
     if method not in RESAMPLE_METHODS:
         raise ValueError(f"method must be one of {RESAMPLE_METHODS}, got {method!r}")
-    if not (math.isfinite(yaw) and math.isfinite(laser_yaw)):
-        raise ValueError(f"pose yaw and laser_yaw must be finite, got {yaw}, {laser_yaw}")
+    yaw = float(_finite("yaw", yaw, ()))
+    laser_yaw = float(_finite("laser_yaw", laser_yaw, ()))
     scan = as_scan(scan)
     _check_coverage(scan, n_beams)
     r = scan.ranges
@@ -513,8 +513,7 @@ class PolicyRuntime:
             raise ValueError(f"resample must be one of {RESAMPLE_METHODS}, got {resample!r}")
         if command_frame not in COMMAND_FRAMES:
             raise ValueError(f"command_frame must be one of {COMMAND_FRAMES}, got {command_frame!r}")
-        if not math.isfinite(laser_yaw):
-            raise ValueError(f"laser_yaw must be finite, got {laser_yaw}")
+        laser_yaw = float(_finite("laser_yaw", laser_yaw, ()))
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an int >= 1, got {threads!r}")
         path = Path(path)
@@ -615,15 +614,21 @@ class PolicyRuntime:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m connav_env.deploy policy.onnx``: print the spec a policy file carries."""
+    """``python -m connav_env.deploy policy.onnx``: print the spec a policy file carries (JSON).
+
+    A file that cannot be run (missing, not a connav export, another format) exits with one
+    line naming the problem.
+    """
     import argparse
 
     parser = argparse.ArgumentParser(description="Print the spec of an exported connav policy.")
     parser.add_argument("path", help="a .onnx file written by python -m connav_rl.export")
     args = parser.parse_args(argv)
-    runtime = PolicyRuntime(args.path)
-    spec = runtime.spec
-    print(json.dumps({**spec.__dict__, "obs_dim": spec.obs_dim, "obs_layout": spec.obs_layout}))
+    try:
+        spec = PolicyRuntime(args.path).spec
+    except (OSError, ImportError, ValueError) as err:
+        raise SystemExit(f"connav_env.deploy: {err}") from None
+    print(json.dumps({**asdict(spec), "obs_dim": spec.obs_dim, "obs_layout": spec.obs_layout}))
 
 
 if __name__ == "__main__":

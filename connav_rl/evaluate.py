@@ -83,6 +83,8 @@ def validate_eval(cfg) -> None:
     Raises:
         ConfigError: naming the first bad option.
     """
+    from connav_env.maps import N_SPLIT_MAPS
+
     if not str(cfg.checkpoint).strip():
         raise ConfigError("checkpoint must name a run directory, a .pt file, shipped, expert or scripted")
     if cfg.n_robots is not None and cfg.n_robots < 1:
@@ -93,8 +95,8 @@ def validate_eval(cfg) -> None:
         raise ConfigError(f"map_seed must be >= 0, got {cfg.map_seed}")
     if cfg.split not in SPLITS:
         raise ConfigError(f"split must be one of {', '.join(SPLITS)}, got {cfg.split!r}")
-    if cfg.map_seed is None and cfg.n_maps > 100:
-        raise ConfigError(f"n_maps must be <= 100 on the built-in {cfg.split} split, got {cfg.n_maps} "
+    if cfg.map_seed is None and cfg.n_maps > N_SPLIT_MAPS:
+        raise ConfigError(f"n_maps must be <= {N_SPLIT_MAPS} on the built-in {cfg.split} split, got {cfg.n_maps} "
                           f"(pass map_seed= for a larger fresh range)")
     if cfg.max_cycles is not None and cfg.max_cycles < 1:
         raise ConfigError(f"max_cycles must be >= 1, got {cfg.max_cycles}")

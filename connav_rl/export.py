@@ -1,4 +1,4 @@
-"""Export a trained policy for a robot: ``python -m connav_rl.export <source> [--out FILE]``.
+"""Export a trained policy for a robot: ``python -m connav_rl.export <checkpoint> [--n-robots N] [--out FILE]``.
 
 The exported file is ONNX: the deterministic policy ``a = shrink(a_mean(o), v_max)`` (the
 mean of the Gaussian, rescaled to norm <= v_max as the environment does, paper III-A),
@@ -8,15 +8,13 @@ carry the observation layout, team size, beams, lidar range, v_max, R_r, R_c, dt
 format version (`connav_env.deploy.PolicySpec.to_metadata`), which the robot runtime
 `connav_env.deploy.PolicyRuntime` checks against what the robot sends.
 
-``source`` is one of
-
-* a training run directory (``checkpoint.pt``, else ``policy.pt``, and ``config.yaml``;
-  see `connav_rl.train`);
-* a ``policy.pt`` (the actor's ``state_dict``; the team size and units are read from a
-  ``config.yaml`` beside it, else from ``--n-robots`` or the policy's input width);
-* a ``checkpoint.pt`` (``{"loss": CPOLoss state_dict, "config": ...}``);
-* ``shipped``: the shipped team policy ``connav_rl/data/policy_n{N}.pt`` for
-  ``--n-robots N`` (default 4), its run config read from ``policy_n{N}.json`` beside it.
+``checkpoint`` is what ``python -m connav_rl.evaluate checkpoint=`` takes for a trained
+policy, loaded by the same loader (`connav_rl.policies.load_actor`): a training run
+directory, a ``checkpoint.pt`` or ``policy.pt``, or ``shipped`` (the packaged team policy
+``connav_rl/data/policy_n{N}.pt`` for ``--n-robots N``, default 4). The team size and the
+env constants are the run's (``env_config.json``, ``config.yaml`` or the checkpoint's
+config; for a bare ``policy.pt``, the width of its input); ``--n-robots`` is checked
+against them.
 
 The export is checked before it is written: onnxruntime runs it on random observations
 (many beyond v_max) and must agree with the torch policy to 1e-5 (`verify_export`).
@@ -28,7 +26,8 @@ Examples::
 
 Needs the ``rl`` and ``export`` extras (torch; onnx and onnxscript for torch's
 ``torch.export``-based ONNX exporter; onnxruntime for the check). The file is opset 18
-(onnxruntime >= 1.14). Prints one JSON line: the output path, the spec and the check.
+(onnxruntime >= 1.14). Prints one JSON line: the output path, team size, observation size,
+the largest onnxruntime-torch difference and the source.
 """
 
 from __future__ import annotations
@@ -50,7 +49,7 @@ from torch import nn
 from connav_env.config import EnvConfig
 from connav_env.deploy import INPUT_NAME, OUTPUT_NAME, PolicySpec
 from connav_rl import policies
-from connav_rl.models import ModelConfig, PolicyNet, make_actor, policy_net, shrink_to_norm
+from connav_rl.models import PolicyNet, policy_net, shrink_to_norm
 
 OPSET = 18
 """ONNX opset of the exported graph (onnxruntime >= 1.14 runs it)."""
@@ -58,162 +57,26 @@ OPSET = 18
 TOLERANCE = 1e-5
 """Largest accepted difference (m/s) between the onnxruntime and torch actions."""
 
-SCALE_KEY = "module.0.module.0.scaler.scale"
-"""Key of the `ObservationScaler` buffer in an actor's ``state_dict`` (its length is D)."""
 
-def shipped_policy_path(n_robots: int, data_dir: str | Path | None = None) -> Path:
-    """The shipped team policy for N robots: ``connav_rl/data/policy_n{N}.pt``.
-
-    Args:
-        n_robots: team size N.
-        data_dir: where to look instead of the package's ``data`` folder.
-
-    Returns:
-        The path of an existing file.
-
-    Raises:
-        FileNotFoundError: no shipped policy for this team size.
-    """
-    path = policies.shipped_policy_path(n_robots)
-    if data_dir is not None:
-        path = Path(data_dir) / path.name
-    if not path.is_file():
-        have = sorted(p.name for p in path.parent.glob("policy_n*.pt"))
-        raise FileNotFoundError(
-            f"source shipped: no shipped policy for n_robots={n_robots} ({path} is absent; shipped: "
-            f"{', '.join(have) or 'none'}); train one with python -m connav_rl.train "
-            f"n_robots={n_robots} and export its run directory")
-    return path
-
-
-def _load(path: Path) -> object:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # unpickling raises many types
-        raise ValueError(f"source: cannot read {path} as a torch file ({err})") from None
-
-
-def actor_state(obj: object, where: str = "source") -> dict[str, torch.Tensor]:
-    """The actor ``state_dict`` inside a ``policy.pt`` or a training ``checkpoint.pt``.
-
-    Args:
-        obj: what `torch.load` returned.
-        where: the argument named in the errors.
-
-    Returns:
-        The state dict of a `connav_rl.models.make_actor` actor.
-
-    Raises:
-        ValueError: neither an actor state dict nor a checkpoint holding one.
-    """
-    if isinstance(obj, dict) and isinstance(obj.get("loss"), dict):
-        prefix = "actor_network."
-        obj = {k[len(prefix):]: v for k, v in obj["loss"].items() if k.startswith(prefix)}
-    if not isinstance(obj, dict) or SCALE_KEY not in obj:
-        raise ValueError(f"{where}: not an actor state_dict (policy.pt) nor a training checkpoint "
-                         "(checkpoint.pt with a 'loss' entry)")
-    return obj
-
-
-def _run_config(path: Path, state: object) -> dict | None:
-    """The run's training config (a checkpoint's, a ``config.yaml`` beside, a shipped JSON's), or None.
-
-    A checkpoint's ``config`` entry first, then a ``config.yaml`` beside the file, then a
-    shipped policy's provenance JSON (``policy_n{N}.json``, its ``config``).
-    """
-    if isinstance(state, dict) and isinstance(state.get("config"), dict):
-        return state["config"]
-    yaml = path.parent / "config.yaml"
-    if yaml.is_file():
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(OmegaConf.load(yaml), resolve=True)
-    meta = path.with_suffix(".json")
-    if meta.is_file():
-        config = json.loads(meta.read_text()).get("config")
-        return config if isinstance(config, dict) else None
-    return None
-
-
-def env_config(run_cfg: dict | None, n_robots: int | None, scale: torch.Tensor) -> EnvConfig:
-    """The environment constants a policy was trained with, checked against its input scaler.
-
-    Args:
-        run_cfg: the run's resolved training config (``n_robots``, ``env``), or None.
-        n_robots: the team size asked for on the command line, or None.
-        scale: the policy's `ObservationScaler` buffer ``[D]`` (1, 1 / v_max, 1 / lidar range).
-
-    Returns:
-        The `EnvConfig`.
-
-    Raises:
-        ValueError: the team size asked for, the run's config and the policy disagree.
-    """
-    kwargs: dict = {}
-    if run_cfg is not None:
-        kwargs = policies.env_options(run_cfg)
-        run_n = run_cfg.get("n_robots")
-        if n_robots is not None and run_n is not None and n_robots != run_n:
-            raise ValueError(f"--n-robots {n_robots}: the run was trained with n_robots={run_n}")
-        n_robots = run_n if n_robots is None else n_robots
-    dim = int(scale.shape[0])
-    if n_robots is None:  # D = n_beams + 4 + 2 (N - 1)
-        n_robots = (dim - EnvConfig(**kwargs).n_beams - 4) // 2 + 1
-    cfg = EnvConfig(n_robots=int(n_robots), **kwargs)
-    if cfg.obs_dim != dim:
-        raise ValueError(f"--n-robots {cfg.n_robots}: the policy takes observations of D = {dim}, a team "
-                         f"of {cfg.n_robots} robots with {cfg.n_beams} beams gives D = {cfg.obs_dim}")
-    from connav_rl.models import ObservationScaler
-
-    if not torch.allclose(ObservationScaler(cfg).scale, scale.float(), rtol=1e-6, atol=0.0):
-        raise ValueError("source: the policy's input scaling (v_max, lidar range) differs from the "
-                         f"config's max_speed={cfg.max_speed}, lidar_range={cfg.lidar_range}")
-    return cfg
-
-
-def load_policy(source: str | Path, n_robots: int | None = None,
-                data_dir: str | Path | None = None) -> tuple[PolicyNet, EnvConfig, str]:
+def load_net(checkpoint: str | Path, n_robots: int | None = None) -> tuple[PolicyNet, EnvConfig, str]:
     """The deterministic mean net of a trained policy and the constants it was trained with.
 
     Args:
-        source: a run directory, a ``policy.pt``, a ``checkpoint.pt`` or ``"shipped"``.
-        n_robots: team size (needed for ``shipped``, default 4; else checked).
-        data_dir: where ``shipped`` looks (default: the package's data folder).
+        checkpoint: a run directory, a ``policy.pt``, a ``checkpoint.pt`` or ``"shipped"``
+            (see `connav_rl.policies.load_actor`).
+        n_robots: team size (which shipped policy, default 4; else checked against the run).
 
     Returns:
         ``(net, cfg, description of the source)``; the net is in eval mode.
 
     Raises:
-        FileNotFoundError: nothing at ``source``.
-        ValueError: an unreadable file, or a team size / config that does not fit.
+        ConfigError: as `connav_rl.policies.load_actor` (nothing there, an unreadable
+            file, a team size or constants that do not fit the weights).
     """
-    if str(source) == "shipped":
-        n_robots = 4 if n_robots is None else n_robots
-        path = shipped_policy_path(n_robots, data_dir)
-        label = f"shipped:{path.name}"
-    else:
-        path = Path(source)
-        if path.is_dir():  # checkpoint.pt always holds the newest weights
-            path = next((path / f for f in ("checkpoint.pt", "policy.pt") if (path / f).is_file()),
-                        path / "policy.pt")
-        if not path.is_file():
-            raise FileNotFoundError(f"source: no policy at {path} (a run directory, policy.pt, "
-                                    "checkpoint.pt or 'shipped')")
-        label = str(path)
-    state = _load(path)
-    weights = actor_state(state)
-    run_cfg = _run_config(path, state)
-    cfg = env_config(run_cfg, n_robots, weights[SCALE_KEY])
-    try:
-        model_cfg = ModelConfig(**run_cfg["model"]) if run_cfg and run_cfg.get("model") else None
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"source: the run's model config is not usable ({err})") from None
-    actor = make_actor(cfg, model_cfg)
-    try:
-        actor.load_state_dict(weights)
-    except RuntimeError as err:
-        raise ValueError(f"source: {path} does not fit the connav policy network ({err})") from None
-    return policy_net(actor).eval(), cfg, label
+    trained = policies.load_actor(str(checkpoint), n_robots)
+    file = Path(trained.info["file"])
+    label = f"shipped:{file.name}" if trained.info["kind"] == "shipped" else str(file)
+    return policy_net(trained.actor), trained.env_cfg, label
 
 
 class DeployablePolicy(nn.Module):
@@ -326,10 +189,10 @@ def export_onnx(net: PolicyNet, cfg: EnvConfig, out: str | Path, source: str = "
     return {"out": str(out), "spec": spec.to_metadata(), "max_abs_diff": diff}
 
 
-def default_out(source: str, n_robots: int | None) -> Path:
+def default_out(source: str, n_robots: int) -> Path:
     """``<run dir>/policy.onnx``, ``<file>.onnx`` beside a file, ``policy_n{N}.onnx`` for shipped."""
     if source == "shipped":
-        return Path(f"policy_n{4 if n_robots is None else n_robots}.onnx")
+        return Path(f"policy_n{n_robots}.onnx")
     path = Path(source)
     return path / "policy.onnx" if path.is_dir() else path.with_suffix(".onnx")
 
@@ -338,15 +201,16 @@ def main(argv: list[str] | None = None) -> dict:
     """Command line: export ``source`` and print one JSON line."""
     parser = argparse.ArgumentParser(prog="python -m connav_rl.export",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("source", help="run directory, policy.pt, checkpoint.pt or 'shipped'")
+    parser.add_argument("checkpoint", help="run directory, policy.pt, checkpoint.pt or 'shipped'")
     parser.add_argument("--n-robots", type=int, default=None,
                         help="team size (shipped: which policy, default 4; else checked)")
-    parser.add_argument("--out", default=None, help="the .onnx file (default: beside the source)")
+    parser.add_argument("--out", default=None, help="the .onnx file (default: beside the checkpoint)")
     args = parser.parse_args(argv)
     try:
-        net, cfg, label = load_policy(args.source, args.n_robots)
-        res = export_onnx(net, cfg, args.out or default_out(args.source, args.n_robots), source=label)
-    except (FileNotFoundError, ValueError, ImportError) as err:
+        _require_exporter()  # before torch reads the weights
+        net, cfg, label = load_net(args.checkpoint, args.n_robots)
+        res = export_onnx(net, cfg, args.out or default_out(args.checkpoint, cfg.n_robots), source=label)
+    except (ValueError, ImportError) as err:  # ConfigError is a ValueError
         raise SystemExit(f"connav_rl.export: {err}") from None
     print(json.dumps({"out": res["out"], "n_robots": cfg.n_robots, "obs_dim": cfg.obs_dim,
                       "max_abs_diff": res["max_abs_diff"], "source": label}))

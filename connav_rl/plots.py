@@ -501,8 +501,10 @@ def _cmd_curves(args) -> list[Path]:
 def _episode_options(args) -> dict:
     if args.map_index < 0:
         raise PlotError(f"--map-index must be >= 0, got {args.map_index}")
-    if args.map_seed is None and args.map_index >= 100:
-        raise PlotError(f"--map-index must be < 100 on the test split, got {args.map_index}")
+    from connav_env.maps import N_SPLIT_MAPS
+
+    if args.map_seed is None and args.map_index >= N_SPLIT_MAPS:
+        raise PlotError(f"--map-index must be < {N_SPLIT_MAPS} on the test split, got {args.map_index}")
     if args.map_seed is not None and args.map_seed < 0:
         raise PlotError(f"--map-seed must be >= 0, got {args.map_seed}")
     if args.max_cycles is not None and args.max_cycles < 1:

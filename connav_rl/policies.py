@@ -22,6 +22,10 @@ deterministically with its mean ``a_mean(o)`` (the environment shrinks it to v_m
 A keyword wins over a file of the same name; write ``./shipped`` for such a path.
 ``n_robots`` is checked against the run's (or, for a bare ``policy.pt``, against the
 observation size the weights were built for); a mismatch is a `ConfigError` naming both.
+
+`load_actor` is the one loader of trained weights: it returns the TorchRL actor and the
+`EnvConfig` it was trained with (the run's recorded ``env_config.json``, then its config's
+``env`` options), for `load_policy` here and for `connav_rl.export`.
 """
 
 from __future__ import annotations
@@ -31,11 +35,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from connav_env.config import EnvConfig
 from connav_rl.configs import ConfigError
+
+if TYPE_CHECKING:  # torch is imported only when weights are loaded
+    from torchrl.modules import ProbabilisticActor
 
 KEYWORDS = ("shipped", "expert", "scripted")
 """Checkpoint names that are not paths."""
@@ -139,8 +147,8 @@ class Located:
 
     Attributes:
         checkpoint: the name or path as given.
-        kind: ``run``, ``checkpoint``, ``policy`` (decided when the file is read), ``shipped``,
-            ``expert`` or ``scripted``.
+        kind: ``run`` (a directory), ``file`` (a ``checkpoint.pt`` or ``policy.pt``, told
+            apart when it is read), ``shipped``, ``expert`` or ``scripted``.
         file: the weights to read (None for ``scripted``).
         n_robots: the team size to drive (checked against the run's config when there is one).
         run_config: the run's resolved config as far as known without reading the weights
@@ -219,12 +227,80 @@ def load_policy(checkpoint: str | Located, n_robots: int | None = None) -> Loade
         return _scripted(loc.n_robots)
     if loc.kind == "expert":
         return _expert(loc.n_robots)
+    from connav_rl.models import policy_net
+
+    trained = load_actor(loc)
+    return LoadedPolicy(_numpy_act(policy_net(trained.actor)), trained.n_robots, trained.env_kwargs,
+                        trained.info)
+
+
+@dataclass
+class TrainedActor:
+    """A trained team policy as a TorchRL actor, with the task it was trained for.
+
+    Attributes:
+        actor: the `connav_rl.models.make_actor` actor holding the run's weights (eval
+            mode, no gradients); ``[*, N, D]`` observations -> ``[*, N, 2]`` actions.
+        env_cfg: the `EnvConfig` it was trained with (team size, beams, units, limits).
+        env_kwargs: the `EnvConfig` fields taken from the run (as `LoadedPolicy.env_kwargs`).
+        info: as `LoadedPolicy.info`.
+    """
+
+    actor: ProbabilisticActor
+    env_cfg: EnvConfig
+    env_kwargs: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_robots(self) -> int:
+        """The team size N the actor drives."""
+        return self.env_cfg.n_robots
+
+
+def load_actor(checkpoint: str | Located, n_robots: int | None = None) -> TrainedActor:
+    """Load the trained actor of a run directory, ``checkpoint.pt``, ``policy.pt`` or ``shipped``.
+
+    Args:
+        checkpoint: as `load_policy`, but not ``expert`` or ``scripted``.
+        n_robots: team size; None takes the checkpoint's. Ignored for a `Located`.
+
+    Returns:
+        The `TrainedActor`.
+
+    Raises:
+        ConfigError: as `locate`; ``expert`` or ``scripted``; an unreadable file; weights
+            that do not fit the team size; or weights whose input scaling (v_max, lidar
+            range) differs from the run's env constants.
+    """
+    loc = checkpoint if isinstance(checkpoint, Located) else locate(checkpoint, n_robots)
+    if loc.kind in ("expert", "scripted"):
+        raise ConfigError(f"checkpoint={loc.kind} is not a trained team policy (name a run directory, "
+                          f"a checkpoint.pt or policy.pt, or shipped)")
+    state = _load_weights(loc.file)
     if loc.kind == "shipped":
         algo = loc.meta.get("algo") or (loc.run_config.get("algo") or {}).get("name")
         seed = loc.meta.get("seed", loc.run_config.get("seed"))
-        return _actor_policy(_load_weights(loc.file), loc.n_robots, loc.run_config, loc.file,
-                             _info("shipped", "shipped", loc.file, algo, seed))
-    return _from_file(loc, n_robots)
+        return _build_actor(state, loc.n_robots, loc.run_config, loc.file,
+                            _info("shipped", "shipped", loc.file, algo, seed))
+    is_checkpoint = isinstance(state.get("loss"), dict)  # else a policy.pt: the actor's state dict
+    kind = "run" if loc.kind == "run" else "checkpoint" if is_checkpoint else "policy"
+    run_config = loc.run_config
+    if is_checkpoint:
+        run_config = state.get("config") or run_config
+        state_dict = {k[len(ACTOR_PREFIX):]: v for k, v in state["loss"].items()
+                      if k.startswith(ACTOR_PREFIX)}
+        if not state_dict:
+            raise ConfigError(f"checkpoint: {loc.file} holds no actor weights ({ACTOR_PREFIX}*)")
+    else:
+        state_dict = state
+    trained = run_config.get("n_robots")
+    if trained is None:
+        n_beams = {**recorded_env(loc.file), **env_options(run_config)}.get("n_beams", EnvConfig.n_beams)
+        trained = n_robots_of_state_dict(state_dict, n_beams)
+    n = resolve_n_robots(loc.n_robots, trained, loc.checkpoint)
+    algo = (run_config.get("algo") or {}).get("name")
+    return _build_actor(state_dict, n, run_config, loc.file,
+                        _info(loc.checkpoint, kind, loc.file, algo, run_config.get("seed")))
 
 
 def _scripted(n: int) -> LoadedPolicy:
@@ -244,30 +320,6 @@ def _expert(n: int) -> LoadedPolicy:
         raise ConfigError(f"checkpoint=expert: {err}") from err
     return LoadedPolicy(_numpy_act(expert), n, {},
                         _info("expert", "expert", shipped_path(), "expert", None))
-
-
-def _from_file(loc: Located, requested: int | None) -> LoadedPolicy:
-    """A run directory's, a ``checkpoint.pt``'s or a ``policy.pt``'s actor."""
-    state = _load_weights(loc.file)
-    is_checkpoint = isinstance(state.get("loss"), dict)  # else a policy.pt: the actor's state dict
-    kind = "run" if loc.kind == "run" else "checkpoint" if is_checkpoint else "policy"
-    run_config = loc.run_config
-    if is_checkpoint:
-        run_config = state.get("config") or run_config
-        state_dict = {k[len(ACTOR_PREFIX):]: v for k, v in state["loss"].items()
-                      if k.startswith(ACTOR_PREFIX)}
-        if not state_dict:
-            raise ConfigError(f"checkpoint: {loc.file} holds no actor weights ({ACTOR_PREFIX}*)")
-    else:
-        state_dict = state
-    trained = run_config.get("n_robots")
-    if trained is None:
-        n_beams = env_options(run_config).get("n_beams", EnvConfig.n_beams)
-        trained = n_robots_of_state_dict(state_dict, n_beams)
-    n = resolve_n_robots(loc.n_robots if loc.n_robots is not None else requested, trained, loc.checkpoint)
-    algo = (run_config.get("algo") or {}).get("name")
-    return _actor_policy(state_dict, n, run_config, loc.file,
-                         _info(loc.checkpoint, kind, loc.file, algo, run_config.get("seed")))
 
 
 def recorded_env(file: Path) -> dict:
@@ -309,8 +361,10 @@ def _load_weights(file: Path) -> dict:
     return state
 
 
-def _actor_policy(state_dict: dict, n: int, run_config: dict, file: Path, info: dict) -> LoadedPolicy:
-    """Build the actor for `n` robots, load `state_dict` and wrap its mean net."""
+def _build_actor(state_dict: dict, n: int, run_config: dict, file: Path, info: dict) -> TrainedActor:
+    """Build the actor for `n` robots with the run's env constants and load `state_dict` into it."""
+    import torch
+
     from connav_rl.models import ModelConfig, make_actor, policy_net
 
     env_kwargs = {**recorded_env(file), **env_options(run_config)}
@@ -320,6 +374,7 @@ def _actor_policy(state_dict: dict, n: int, run_config: dict, file: Path, info: 
     except (TypeError, ValueError) as err:
         raise ConfigError(f"checkpoint: the run config of {file} is not usable: {err}") from err
     actor = make_actor(env_cfg, model_cfg)
+    scale = policy_net(actor).scaler.scale.clone()  # what the run's constants give
     try:
         actor.load_state_dict(state_dict)
     except (RuntimeError, KeyError) as err:
@@ -327,10 +382,13 @@ def _actor_policy(state_dict: dict, n: int, run_config: dict, file: Path, info: 
         detail = first[1].strip() if len(first) > 1 else first[0] if first else type(err).__name__
         raise ConfigError(f"checkpoint: the weights in {file} do not fit a policy for n_robots={n} "
                           f"({detail})") from err
-    net = policy_net(actor).eval()
-    for p in net.parameters():
+    if not torch.allclose(policy_net(actor).scaler.scale, scale, rtol=1e-6, atol=0.0):
+        raise ConfigError(f"checkpoint: the input scaling of the weights in {file} does not match the "
+                          f"run's max_speed={env_cfg.max_speed}, lidar_range={env_cfg.lidar_range}")
+    actor.eval()
+    for p in actor.parameters():
         p.requires_grad_(False)
-    return LoadedPolicy(_numpy_act(net), n, env_kwargs, info)
+    return TrainedActor(actor, env_cfg, env_kwargs, info)
 
 
 def _numpy_act(module) -> Callable[[np.ndarray], np.ndarray]:

@@ -14,7 +14,7 @@ Run (ROS 2 Humble or newer, after ``pip install "connav_env[deploy]"``)::
 
 Safety: until every input has arrived, whenever one is older than ``max_age`` seconds, and
 whenever the runtime rejects an input, the node publishes a zero Twist (and says why, at
-most once a second); it also sends a zero Twist when it shuts down.
+most once a second); it also sends a zero Twist when it is stopped with Ctrl-C.
 """
 
 from __future__ import annotations
@@ -24,8 +24,10 @@ import math
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped, Twist
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import LaserScan
 
 from connav_env.deploy import PolicyRuntime, body_to_world
@@ -135,18 +137,23 @@ class ConnavPolicyNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Spin the node until Ctrl-C, then stop the robot."""
-    rclpy.init(args=args)
+    """Spin the node until Ctrl-C, then stop the robot.
+
+    rclpy's own SIGINT handler (Humble and newer) shuts the context down before
+    ``KeyboardInterrupt`` reaches this function, and a context that is shut down can no
+    longer publish; so it is turned off, and the zero Twist goes out before the shutdown.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = ConnavPolicyNode()
     try:
         rclpy.spin(node)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.stop()
+        if rclpy.ok():  # after an external shutdown nothing can be published any more
+            node.stop()
         node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

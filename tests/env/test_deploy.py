@@ -217,12 +217,16 @@ def test_nearest_and_min_on_a_hand_scan():
 
 
 def test_empty_sector_reads_nothing_and_clips_at_lidar_range():
-    scan = plain_scan(90, value=5.0)
+    scan = plain_scan(90, value=2.5)  # one reading per sim beam; reading j at -pi + 4 j degrees
     ranges = scan.ranges.copy()
     ranges[45 + 3] = np.nan  # sim beam 3's only reading
+    ranges[45 + 7] = 5.0  # beyond the 4 m lidar range but within the scanner's
     scan = deploy.Scan(ranges, scan.angle_min, scan.angle_increment, RANGE_MIN, RANGE_MAX)
-    out = deploy.scan_to_lidar(scan, 0.0, 90, 4.0)
-    assert (out == 4.0).all()
+    for method in deploy.RESAMPLE_METHODS:
+        out = deploy.scan_to_lidar(scan, 0.0, 90, 4.0, method)
+        want = np.full(90, 2.5)
+        want[3] = want[7] = 4.0  # nothing seen / clipped
+        np.testing.assert_array_equal(out, want)
 
 
 # ----------------------------------------------------------------------------------------
@@ -316,6 +320,40 @@ def test_bad_scan_is_named(tmp_path, scan, match):
     runtime = _runtime(tmp_path)
     with pytest.raises(ValueError, match=match):
         runtime.act(scan, **GOOD)
+
+
+@pytest.mark.parametrize("obs, match", [
+    (np.zeros(99), r"obs must have shape \[100\] or \[B, 100\] \(N = 4\), got \(99,\)"),
+    (np.zeros((2, 3, 100)), r"obs must have shape .* got \(2, 3, 100\)"),
+    (np.full(100, np.nan), "obs must be finite"),
+])
+def test_bad_observation_is_named(tmp_path, obs, match):
+    with pytest.raises(ValueError, match=match):
+        _runtime(tmp_path).policy(obs)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"laser_yaw": math.nan}, "laser_yaw must be finite"),
+    ({"laser_yaw": "left"}, "laser_yaw must be numbers"),
+])
+def test_bad_laser_yaw_is_named(tmp_path, kwargs, match):
+    spec = spec_for(4)
+    path = linear_policy(tmp_path / "p.onnx", spec, *goal_seeker(spec, 1.0))
+    with pytest.raises(ValueError, match=match):
+        deploy.PolicyRuntime(path, **kwargs)
+    with pytest.raises(ValueError, match=match):
+        deploy.scan_to_lidar(plain_scan(), 0.0, 90, 4.0, **kwargs)
+
+
+def test_cli_prints_the_files_spec_and_refuses_junk_in_one_line(tmp_path, capsys):
+    spec = spec_for(3)
+    deploy.main([str(linear_policy(tmp_path / "p.onnx", spec, *goal_seeker(spec, 1.0)))])
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["n_robots"] == 3 and printed["obs_dim"] == 98 and printed["max_speed"] == 0.7
+    assert printed["obs_layout"] == {"lidar": [0, 90], "velocity": [90, 92], "goal": [92, 94],
+                                     "teammates": [94, 98]}
+    with pytest.raises(SystemExit, match=r"^connav_env.deploy: path: no policy file at"):
+        deploy.main([str(tmp_path / "absent.onnx")])
 
 
 def test_a_laserscan_like_message_is_accepted(tmp_path):
@@ -469,9 +507,11 @@ def fake_ros(monkeypatch):
     import types
 
     mods = {name: types.ModuleType(name) for name in
-            ("rclpy", "rclpy.node", "rclpy.qos", "geometry_msgs", "geometry_msgs.msg", "sensor_msgs",
-             "sensor_msgs.msg")}
+            ("rclpy", "rclpy.node", "rclpy.qos", "rclpy.signals", "rclpy.executors", "geometry_msgs",
+             "geometry_msgs.msg", "sensor_msgs", "sensor_msgs.msg")}
     mods["rclpy.node"].Node = _FakeNode
+    mods["rclpy.signals"].SignalHandlerOptions = SimpleNamespace(NO="NO", ALL="ALL")
+    mods["rclpy.executors"].ExternalShutdownException = type("ExternalShutdownException", (Exception,), {})
     mods["rclpy.qos"].qos_profile_sensor_data = "sensor_data"
     mods["geometry_msgs.msg"].PoseStamped, mods["geometry_msgs.msg"].Twist = _PoseStamped, _Twist
     mods["sensor_msgs.msg"].LaserScan = _LaserScan
@@ -529,3 +569,29 @@ def test_ros2_example_node_publishes_the_policy_command(tmp_path, monkeypatch, f
         node.subs[topic][1](msg)
     tick()
     assert (sent[-1].linear.x, sent[-1].linear.y) == (0.0, 0.0) and "scan has 60 readings" in node.logs[-1]
+
+
+def test_ros2_example_main_stops_the_robot_on_ctrl_c_while_the_context_is_alive(tmp_path, monkeypatch,
+                                                                                fake_ros):
+    spec = spec_for(2)
+    policy = linear_policy(tmp_path / "p.onnx", spec, *goal_seeker(spec, 10.0))
+    monkeypatch.setattr(_FakeNode, "overrides", {"policy": str(policy), "n_robots": 2})
+    calls, nodes = [], []
+    rclpy = sys.modules["rclpy"]
+
+    def spin(node):
+        nodes.append(node)
+        node.last_world_cmd = np.array([0.5, 0.0])
+        raise KeyboardInterrupt
+
+    rclpy.init = lambda args=None, signal_handler_options="ALL": calls.append(("init", signal_handler_options))
+    rclpy.spin = spin
+    rclpy.ok = lambda: ("shutdown",) not in calls
+    rclpy.try_shutdown = lambda: calls.append(("shutdown",))
+    monkeypatch.setattr(_FakeNode, "destroy_node", lambda self: calls.append(("destroy",)), raising=False)
+    fake_ros.main([])
+    (node,) = nodes
+    sent = node.pubs["cmd_vel"].sent
+    assert calls == [("init", "NO"), ("destroy",), ("shutdown",)]  # rclpy's SIGINT handler off
+    assert len(sent) == 1 and (sent[0].linear.x, sent[0].linear.y) == (0.0, 0.0)
+    assert not node.last_world_cmd.any()

@@ -231,3 +231,24 @@ def test_a_run_is_evaluated_on_the_env_constants_it_recorded(run_dir, tmp_path):
     (copy / "env_config.json").write_text("{not json")
     with pytest.raises(ConfigError, match="env_config.json"):
         policies.load_policy(str(copy))
+
+
+@pytest.mark.parametrize("option, message", [
+    ({"checkpoint": " "}, r"^checkpoint must name"),
+    ({"n_robots": 0}, r"^n_robots must be >= 1, got 0"),
+    ({"map_seed": -1}, r"^map_seed must be >= 0, got -1"),
+    ({"split": "random"}, r"^split must be one of train, test, got 'random'"),
+    ({"n_maps": 101}, r"^n_maps must be <= 100 on the built-in test split, got 101"),
+    ({"max_cycles": 0}, r"^max_cycles must be >= 1, got 0"),
+    ({"n_maps": 3, "gif_map": 3}, r"^gif_map must be in \[0, n_maps\) = \[0, 3\), got 3"),
+    ({"fps": 0.0}, r"^fps must be > 0, got 0.0"),
+    ({"threads": 0}, r"^threads must be >= 1, got 0"),
+])
+def test_each_bad_option_is_named(option, message):
+    with pytest.raises(ConfigError, match=message):
+        ev.validate_eval(_cfg(**option))
+
+
+def test_the_defaults_and_a_large_fresh_range_pass_the_checks():
+    ev.validate_eval(_cfg())
+    ev.validate_eval(_cfg(map_seed=500_000, n_maps=200, gif_map=199))  # no cap off the built-in split

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -24,7 +25,8 @@ from connav_env import deploy
 from connav_env.config import EnvConfig, obs_layout
 from connav_env.maps import MapSet, generate_map
 from connav_env.sim import Simulator
-from connav_rl import export, runlog
+from connav_rl import export, policies, runlog
+from connav_rl.configs import ConfigError
 from connav_rl.models import ACTION_KEY, OBS_KEY, make_actor, make_critic, policy_net
 from connav_rl.objectives.cpo import CPOLoss
 
@@ -139,31 +141,59 @@ def test_checkpoint_and_bare_policy_sources(tmp_path, one_torch_thread):
     bare.parent.mkdir()
     torch.save(actor.state_dict(), bare)
     for source, n in ((ckpt, None), (ckpt.parent, N), (bare, None), (bare, N)):
-        net, got_cfg, _ = export.load_policy(source, n)
-        assert got_cfg.n_robots == N
+        net, got_cfg, label = export.load_net(source, n)
+        assert got_cfg.n_robots == N and label.endswith(("checkpoint.pt", "weights.pt"))
         out = export.DeployablePolicy(net, got_cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
         np.testing.assert_allclose(out, want, rtol=0, atol=1e-6)
-    with pytest.raises(ValueError, match="trained with n_robots=3"):
-        export.load_policy(ckpt, 4)
-    with pytest.raises(ValueError, match="D = 98"):
-        export.load_policy(bare, 4)
-    with pytest.raises(ValueError, match="not an actor state_dict"):
-        torch.save({"weights": torch.zeros(3)}, tmp_path / "junk.pt")
-        export.load_policy(tmp_path / "junk.pt")
-    with pytest.raises(FileNotFoundError, match="no policy at"):
-        export.load_policy(tmp_path / "nowhere")
+    with pytest.raises(ConfigError, match="n_robots=4 does not match the checkpoint: .*trained with n_robots=3"):
+        export.load_net(ckpt, 4)
+    with pytest.raises(ConfigError, match="n_robots=4 does not match the checkpoint: .*trained with n_robots=3"):
+        export.load_net(bare, 4)  # N read from the width of the weights' input
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "junk.pt")
+    with pytest.raises(ConfigError, match="junk.pt do not fit a policy"):
+        export.load_net(tmp_path / "junk.pt")
+    with pytest.raises(ConfigError, match="no run directory or file at"):
+        export.load_net(tmp_path / "nowhere")
+    with pytest.raises(ConfigError, match="checkpoint=scripted is not a trained team policy"):
+        export.load_net("scripted")
 
 
-def test_shipped_resolves_policy_n_and_says_when_absent(tmp_path, one_torch_thread):
-    with pytest.raises(FileNotFoundError, match=r"no shipped policy for n_robots=2 .*policy_n2\.pt is absent"):
-        export.load_policy("shipped", 2, data_dir=tmp_path)
+def test_the_runs_recorded_constants_are_exported_and_a_mismatch_is_refused(tmp_path, one_torch_thread):
+    """A run trained at v_max = 0.5 exports v_max = 0.5 (from env_config.json), in the graph too."""
+    import dataclasses
+
+    slow = EnvConfig(n_robots=N, max_speed=0.5)
+    torch.manual_seed(4)
+    actor = make_actor(slow)
+    with torch.no_grad():
+        policy_net(actor).trunk[-1].weight.mul_(100.0)
+    run_dir = save_run(tmp_path / "slow", actor, N)
+    (run_dir / "env_config.json").write_text(json.dumps(dataclasses.asdict(slow)))
+    res = export.main([str(run_dir), "--out", str(tmp_path / "slow.onnx")])
+    assert float(res["spec"]["max_speed"]) == 0.5
+    obs = export.random_observations(slow, 200, seed=5)
+    raw, want = actor_actions(actor, obs, 0.5)
+    assert (np.linalg.norm(raw, axis=1) > 0.5).sum() > 20
+    runtime = deploy.PolicyRuntime(tmp_path / "slow.onnx", n_robots=N)
+    np.testing.assert_allclose(runtime.policy(obs), want, rtol=0, atol=1e-5)
+    (run_dir / "env_config.json").unlink()  # today's default v_max = 0.7 no longer fits the weights
+    with pytest.raises(SystemExit, match="input scaling of the weights .* max_speed=0.7"):
+        export.main([str(run_dir), "--out", str(tmp_path / "wrong.onnx")])
+    assert not (tmp_path / "wrong.onnx").exists()
+
+
+def test_shipped_resolves_policy_n_and_says_when_absent(tmp_path, monkeypatch, one_torch_thread):
+    monkeypatch.setattr(policies, "shipped_policy_path", lambda n: tmp_path / f"policy_n{n}.pt")
+    with pytest.raises(ConfigError, match=r"no shipped policy for n_robots=2 .*policy_n2\.pt is missing"):
+        export.load_net("shipped", 2)
     actor = bold_actor(2, seed=3)
     torch.save(actor.state_dict(), tmp_path / "policy_n2.pt")
-    net, cfg, label = export.load_policy("shipped", 2, data_dir=tmp_path)
+    net, cfg, label = export.load_net("shipped", 2)
     assert cfg.n_robots == 2 and label == "shipped:policy_n2.pt"
     obs = export.random_observations(cfg, 16)
     _, want = actor_actions(actor, obs, cfg.max_speed)
     out = export.DeployablePolicy(net, cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
     np.testing.assert_allclose(out, want, rtol=0, atol=1e-6)
-    with pytest.raises(SystemExit, match="connav_rl.export: source: no policy at"):
+    assert export.default_out("shipped", 2) == Path("policy_n2.onnx")
+    with pytest.raises(SystemExit, match="connav_rl.export: checkpoint: no run directory or file at"):
         export.main([str(tmp_path / "missing")])

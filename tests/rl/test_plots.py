@@ -102,11 +102,20 @@ def test_curves_command_errors_are_one_line(tmp_path):
     assert _error(["bogus"]).startswith("error: python -m connav_rl.plots: argument command")
 
 
-def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path):
+def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path, capsys):
+    from connav_rl.evaluate import record_episode
+    from connav_rl.policies import load_policy
+
     out = tmp_path / "fig5c.png"
     plots.main(["lambda2", "scripted", "expert", "--n-robots", "3", "--map-index", "2",
                 "--max-cycles", "40", "--out", str(out)])
     assert out.read_bytes()[:8] == PNG
+    printed = capsys.readouterr().out
+    for name, label in (("scripted", "scripted go-to-goal"), ("expert", "expert on every robot")):
+        e = record_episode(load_policy(name, 3), map_index=2, split="test", max_cycles=40)
+        assert e["map_seed"] == 100_002
+        assert (f"{label}: {e['outcome']} after {e['steps']} steps, connected throughout: "
+                f"{bool(e['connected'].all())}") in printed
     assert "--labels: 3 labels for 2 checkpoints" in _error(
         ["lambda2", "scripted", "expert", "--labels", "a", "b", "c", "--out", str(tmp_path / "x.png")])
     assert "no run directory or file at nope" in _error(["lambda2", "nope", "--out", str(tmp_path / "x.png")])
@@ -115,11 +124,15 @@ def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path):
 def test_gif_command_renders_one_episode(tmp_path):
     from PIL import Image
 
+    from connav_rl.evaluate import record_episode
+    from connav_rl.policies import load_policy
+
     out = tmp_path / "ep.gif"
     plots.main(["gif", "scripted", "--n-robots", "3", "--map-seed", "777", "--max-cycles", "12",
                 "--size", "128", "--out", str(out)])
+    episode = record_episode(load_policy("scripted", 3), map_index=0, map_seed=777, max_cycles=12)
     with Image.open(out) as im:
-        assert im.size == (128, 128) and 2 <= im.n_frames <= 13
+        assert im.size == (128, 128) and im.n_frames == episode["steps"] + 1
 
 
 def test_table_mean_and_std_against_a_hand_computation(tmp_path):

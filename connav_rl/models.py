@@ -325,8 +325,22 @@ class PolicyNet(nn.Module):
         return loc
 
 
+MIN_TARGET_SCALE = 1.0
+"""Floor of the value nets' output scale (in reward or cost units), so that a batch of
+equal targets (e.g. all-zero costs) does not blow the last layer up."""
+
+
 class ValueNet(nn.Module):
     """A value estimate from one robot's observation: V or V_c (paper III-D, value network).
+
+    ``V(o) = out_loc + out_scale * mlp(scaled o)``: the tanh MLP works on standardised
+    targets and the two buffers carry the return's scale. Without them a tanh net must
+    reach returns of tens to hundreds with its output weights alone; fitted by L-BFGS at
+    a fixed step (Table II), its hidden units saturated and both critics collapsed to a
+    constant (explained variance 0 on fresh batches, measured in session 2). `renormalize`
+    moves the buffers to a batch's target statistics while keeping every output unchanged
+    (the "preserving outputs" step of Pop-Art, van Hasselt et al. 2016), the way rllab's
+    L-BFGS baselines normalise their outputs.
 
     Args:
         cfg: the environment's constants (N, beams, units).
@@ -338,6 +352,8 @@ class ValueNet(nn.Module):
         model_cfg = model_cfg or ModelConfig()
         self.scaler = ObservationScaler(cfg)
         self.mlp = tanh_mlp(cfg.obs_dim, model_cfg.value_hidden, 1, VALUE_OUT_GAIN)
+        self.register_buffer("out_loc", torch.zeros(()))
+        self.register_buffer("out_scale", torch.ones(()))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Value of each robot's observation.
@@ -348,7 +364,32 @@ class ValueNet(nn.Module):
         Returns:
             ``[*, 1]`` values.
         """
-        return self.mlp(self.scaler(obs))
+        return self.out_loc + self.out_scale * self.mlp(self.scaler(obs))
+
+    @torch.no_grad()
+    def renormalize(self, targets: torch.Tensor) -> float:
+        """Move the output buffers to the mean and std of ``targets``, keeping V unchanged.
+
+        With old ``(mu0, s0)`` and new ``(mu1, s1)`` the last layer becomes
+        ``W' = W s0 / s1`` and ``b' = (s0 b + mu0 - mu1) / s1``, so
+        ``mu1 + s1 (W' h + b') = mu0 + s0 (W h + b)`` for every hidden ``h``.
+
+        Args:
+            targets: ``[*]`` value targets of a batch.
+
+        Returns:
+            The new scale ``s1`` (>= `MIN_TARGET_SCALE`).
+        """
+        mu1 = targets.mean()
+        s1 = targets.std().clamp_min(MIN_TARGET_SCALE) if targets.numel() > 1 else \
+            torch.tensor(MIN_TARGET_SCALE)
+        last = self.mlp[-1]
+        mu0, s0 = self.out_loc.clone(), self.out_scale.clone()
+        last.weight.mul_(s0 / s1)
+        last.bias.mul_(s0).add_(mu0 - mu1).div_(s1)
+        self.out_loc.copy_(mu1)
+        self.out_scale.copy_(s1)
+        return float(s1)
 
 
 def make_actor(cfg: EnvConfig, model_cfg: ModelConfig | None = None) -> ProbabilisticActor:

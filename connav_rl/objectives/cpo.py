@@ -298,7 +298,11 @@ class CPOLoss(LossModule):
             from converged after 10 iterations on real rollouts, so fewer would change
             the critics, not just the time.
         critic_history: L-BFGS ``history_size``.
-        critic_line_search: L-BFGS ``line_search_fn`` (None: fixed step ``critic_lr``).
+        critic_line_search: L-BFGS ``line_search_fn``: ``"strong_wolfe"`` (default; the
+            step ``critic_lr`` is then the line search's first trial, as in the scipy
+            L-BFGS that rllab-era code used) or None (every step is exactly ``critic_lr``
+            times the L-BFGS direction: on real connav returns that fit stalled, and
+            without output normalisation it diverged).
 
     Raises:
         ValueError: on out-of-range hyper-parameters or a missing cost critic.
@@ -373,7 +377,7 @@ class CPOLoss(LossModule):
         critic_lr: float = 0.1,
         critic_iters: int = 20,
         critic_history: int = 10,
-        critic_line_search: str | None = None,
+        critic_line_search: str | None = "strong_wolfe",
     ) -> None:
         if constrained and cost_critic_network is None:
             raise ValueError("constrained=True needs a cost_critic_network")
@@ -810,14 +814,18 @@ class CPOLoss(LossModule):
                                   line_search_fn=self.critic_line_search)
         inputs = tensordict.select(*critic.in_keys, strict=True).copy()
         target = target.detach()
+        # a critic with output normalisation (connav_rl.models.ValueNet) is fitted on
+        # standardised targets: the same minimiser, a well-scaled problem for L-BFGS
+        net = getattr(critic, "module", None)
+        scale = net.renormalize(target) if hasattr(net, "renormalize") else 1.0
 
         def closure() -> torch.Tensor:
             optim.zero_grad()
-            loss = (critic(inputs).get(key) - target).pow(2).mean()  # Eq. (11)
+            loss = (critic(inputs).get(key) - target).pow(2).mean() / scale**2  # Eq. (11)
             loss.backward()
             return loss
 
-        before = float(optim.step(closure).detach())  # the first closure's loss
+        before = float(optim.step(closure).detach()) * scale**2  # the first closure's loss
         optim.zero_grad(set_to_none=True)
         with torch.no_grad():
             return before, float((critic(inputs).get(key) - target).pow(2).mean())

@@ -328,6 +328,41 @@ def test_critics_are_independent():
     assert v.in_keys == [OBS_KEY]
 
 
+def test_renormalize_keeps_every_value_and_moves_the_output_buffers():
+    torch.manual_seed(0)
+    net = ValueNet(EnvConfig(n_robots=3))
+    obs = torch.rand(64, EnvConfig(n_robots=3).obs_dim, dtype=torch.float64) * 3
+    net = net.double()
+    for targets in (torch.randn(500, dtype=torch.float64) * 40 + 60,  # rewards-like
+                    torch.zeros(7, dtype=torch.float64)):  # all-equal costs: the scale floor
+        before = net(obs)
+        scale = net.renormalize(targets)
+        torch.testing.assert_close(net(obs), before, rtol=1e-12, atol=1e-10)
+        assert float(net.out_loc) == pytest.approx(float(targets.mean()))
+        assert scale == pytest.approx(max(float(targets.std()), 1.0)) == float(net.out_scale)
+
+
+def test_lbfgs_fit_explains_large_offset_returns(one_torch_thread):
+    """Returns of mean 60 and std 20 (the scale of real connav returns): the critic must fit
+    them, not collapse to a constant (what the unnormalised fit did)."""
+    from connav_rl.objectives.cpo import CPOLoss
+
+    torch.manual_seed(0)
+    cfg = EnvConfig(n_robots=3)
+    critic = make_critic(cfg, "state_value")
+    loss = CPOLoss(make_actor(cfg), critic, constrained=False, lambda_e=0.0)
+    obs = torch.rand(512, 3, cfg.obs_dim)
+    goal = obs[..., obs_layout(3)["goal"]]
+    target = (60 + 20 * torch.tanh(3 * (goal[..., :1] - 0.5)) + 10 * goal[..., 1:]).detach()
+    td = TensorDict({OBS_KEY: obs}, batch_size=[512])
+    for _ in range(8):  # eight updates' fits of 20 iterations each
+        loss._fit_critic(critic, STATE_VALUE_KEY, target, td)
+    with torch.no_grad():
+        value = critic(td.copy()).get(STATE_VALUE_KEY)
+    explained = 1 - float((target - value).var() / target.var())
+    assert explained > 0.9, explained  # the old fit (no normalisation, fixed step) gave < 0
+
+
 # ----------------------------------------------------------------------------- errors, helpers
 
 

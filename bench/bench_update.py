@@ -64,6 +64,34 @@ def make_batch(cfg, actor, team_steps: int, envs: int, seed: int = 0):
     return td
 
 
+def count_flops(run, loss, state: dict) -> float:
+    """Floating-point operations of one ``run()`` (an update), by torch's FLOP counter.
+
+    Counts the matrix products and convolutions (forward and backward), which are nearly
+    all of an update's arithmetic; the networks are reset to ``state`` first.
+    """
+    from torch.utils.flop_counter import FlopCounterMode
+
+    loss.load_state_dict(state)
+    with FlopCounterMode(display=False) as counter:
+        run()
+    return float(counter.get_total_flops())
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 9) -> float:
+    """This machine's float32 matrix-product speed on torch's current threads (GFLOP/s, median)."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    speeds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        speeds.append(2 * n**3 / (time.perf_counter() - t0) / 1e9)
+    return statistics.median(speeds)
+
+
 def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repeats: int = 7,
                  cg_iters: int = 10, fvp_subsample: int = 5, critic_iters: int = 20,
                  threads: int = 1, seed: int = 0, fisher: str = "auto") -> dict:
@@ -115,7 +143,11 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
             runs.append(dt)
             phases.append({key: float(v) for key, v in out.items() if key.startswith("time_")})
             backtracks.append(int(out["backtracks"]))
+    flops = count_flops(lambda: loss.update(batch.clone()), loss, state)
+    peak = matmul_gflops()
     return {
+        "gflop_per_update": flops / 1e9, "matmul_gflops": peak,
+        "arithmetic_bound_s": flops / 1e9 / peak,
         "team_steps": team_steps, "n_robots": n_robots,
         "robot_transitions": (team_steps // envs) * envs * n_robots, "envs": envs,
         "cg_iters": cg_iters, "fvp_subsample": fvp_subsample, "critic_iters": critic_iters,
@@ -152,6 +184,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"{res['critic_iters']}, {res['threads']} threads")
     print(f"  median {res['median_s']:.3f} s   runs " +
           " ".join(f"{t:.3f}" for t in res["runs_s"]))
+    print(f"  {res['gflop_per_update']:.1f} GFLOP per update (matrix products and convolutions); "
+          f"float32 matmul here {res['matmul_gflops']:.0f} GFLOP/s on {res['threads']} thread(s): "
+          f"arithmetic alone needs >= {res['arithmetic_bound_s']:.2f} s")
     print("  phases (median s): " + ", ".join(
         f"{k[5:]} {v:.3f}" for k, v in res["phases_s"].items()))
     print(f"  load average before/after: {res['loadavg_before'][0]:.2f} / "

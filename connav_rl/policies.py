@@ -323,18 +323,24 @@ def _expert(n: int) -> LoadedPolicy:
 
 
 def recorded_env(file: Path) -> dict:
-    """The env constants a run recorded beside `file` (``env_config.json``; {} if none).
+    """The env constants recorded for `file` ({} if none).
 
-    Runs record every `EnvConfig` field, so they are evaluated on their own task even after
-    a default changes (``config.yaml`` holds only the options that were set).
+    A run's ``env_config.json`` beside it, or the ``env_config`` entry of a shipped policy's
+    provenance JSON (``policy_nN.json``). Runs record every `EnvConfig` field, so they are
+    evaluated on their own task even after a default changes (``config.yaml`` holds only the
+    options that were set).
     """
-    path = file.parent / "env_config.json"
+    path, entry = file.parent / "env_config.json", None
     if not path.is_file():
-        return {}
+        path, entry = file.with_suffix(".json"), "env_config"
+        if not path.is_file():
+            return {}
     try:
         recorded = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise ConfigError(f"checkpoint: cannot read {path} ({err})") from err
+    if entry is not None:
+        recorded = recorded.get(entry) or {} if isinstance(recorded, dict) else {}
     return {k: v for k, v in recorded.items() if k in _ENV_FIELDS}
 
 

@@ -9,6 +9,7 @@ weights scaled up so that the robots move; episodes are cut at 20 steps.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -178,6 +179,11 @@ def test_shipped_loads_the_packaged_file_of_the_team_size(run_dir, tmp_path, mon
     assert (report["algo"], report["seed"], report["policy"]["kind"]) == ("cpo_bc", 1, "shipped")
     with pytest.raises(ConfigError, match=r"^checkpoint=shipped: no shipped policy for n_robots=4 .*sizes: 3"):
         policies.load_policy("shipped", 4)
+    # the provenance's env_config (written by results/ship_policies.py) fixes the task
+    meta = json.loads(shipped.with_suffix(".json").read_text())
+    meta["env_config"] = dataclasses.asdict(EnvConfig(n_robots=3, goal_radius=0.9))
+    shipped.with_suffix(".json").write_text(json.dumps(meta))
+    assert policies.load_policy("shipped", 3).env_kwargs["goal_radius"] == 0.9
 
 
 def test_gif_option_renders_the_evaluated_episode(tmp_path):
@@ -214,8 +220,6 @@ def test_bad_inputs_fail_in_one_line(overrides, message, run_dir, tmp_path):
 
 def test_a_run_is_evaluated_on_the_env_constants_it_recorded(run_dir, tmp_path):
     """``env_config.json`` (written by the trainer) wins over today's defaults."""
-    import dataclasses
-    import json
 
     copy = tmp_path / "run"
     copy.mkdir()

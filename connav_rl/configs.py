@@ -109,6 +109,8 @@ class AlgoConfig:
             OpenAI baselines' TRPO ``[::5]``; 1: exact, about 2.5x slower per update.
         fisher: Fisher-vector product, ``auto``, ``layerwise``, ``analytic`` or ``autograd``
             (all exact; see `connav_rl.objectives.fisher`).
+        cross_fit: experimental, off (not the paper's method): g and b from disjoint halves
+            of the batch (`CPOLoss`'s ``cross_fit``).
     """
 
     name: str = "cpo_bc"
@@ -127,6 +129,7 @@ class AlgoConfig:
     gae_lambda: float = 0.95
     fvp_subsample: int = 5
     fisher: str = "auto"
+    cross_fit: bool = False
 
 
 @dataclass

@@ -97,7 +97,7 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         gamma=algo.gamma, gamma_c=algo.gamma_c, damping=algo.damping, cg_iters=algo.cg_iters,
         advantage=algo.advantage, gae_lambda=algo.gae_lambda, fvp_subsample=algo.fvp_subsample,
         fisher=algo.fisher,
-        critic_lr=algo.critic_lr, critic_iters=algo.critic_iters,
+        critic_lr=algo.critic_lr, critic_iters=algo.critic_iters, cross_fit=algo.cross_fit,
     )
     loss.set_keys(**CONNAV_KEYS)
     expert = None

@@ -298,6 +298,12 @@ class CPOLoss(LossModule):
             from converged after 10 iterations on real rollouts, so fewer would change
             the critics, not just the time.
         critic_history: L-BFGS ``history_size``.
+        cross_fit: experimental (off by default, not the paper's method): estimate ``g`` on
+            the even actor chunks and ``b`` on the odd ones (each scaled by 2), so that
+            ``r = g.H^-1.b`` has no same-sample terms. On connav batches the reward and cost
+            advantages are anti-correlated per sample (reaching the goal ends the cost), which
+            with same-sample estimates biases r negative and keeps the constraint inactive
+            (``results/diagnostics``). Needs at least two chunks.
         critic_line_search: L-BFGS ``line_search_fn``: ``"strong_wolfe"`` (default; the
             step ``critic_lr`` is then the line search's first trial, as in the scipy
             L-BFGS that rllab-era code used) or None (every step is exactly ``critic_lr``
@@ -378,6 +384,7 @@ class CPOLoss(LossModule):
         critic_iters: int = 20,
         critic_history: int = 10,
         critic_line_search: str | None = "strong_wolfe",
+        cross_fit: bool = False,
     ) -> None:
         if constrained and cost_critic_network is None:
             raise ValueError("constrained=True needs a cost_critic_network")
@@ -417,6 +424,7 @@ class CPOLoss(LossModule):
         self.backtrack_coeff = float(backtrack_coeff)
         self.max_backtracks = int(max_backtracks)
         self.fvp_subsample = int(fvp_subsample)
+        self.cross_fit = bool(cross_fit)
         self.fisher = fisher
         self.last_fisher: str | None = None
         self._fisher_auto: str | None = None  # what "auto" resolved to for this actor
@@ -889,11 +897,15 @@ class CPOLoss(LossModule):
         kl_terms: list[torch.Tensor] = []
         totals = {"objective": 0.0, "surrogate": 0.0, "bc": 0.0, "cost_surrogate": 0.0}
         entropy = 0.0
-        for rows in chunks:
+        cross_fit = self.cross_fit and use_cost and len(chunks) > 1
+        for k, rows in enumerate(chunks):
             dist, old = self._dist_pair(batch.td[rows])
             surr = self._surrogates(dist, batch, rows)
-            g += flat_grad(surr["objective"], params, retain_graph=use_cost or reuse_kl)
-            if use_cost:
+            for_g = not cross_fit or k % 2 == 0  # cross-fitting: g on even chunks, b on odd ones
+            for_b = use_cost and (not cross_fit or k % 2 == 1)
+            if for_g:
+                g += flat_grad(surr["objective"], params, retain_graph=for_b or reuse_kl)
+            if for_b:
                 b += flat_grad(surr["cost_surrogate"], params, retain_graph=reuse_kl)
             if reuse_kl:
                 kl_terms.append(_sum_kl(old, dist, surr["log_prob"].shape, batch.action[rows]))
@@ -905,6 +917,10 @@ class CPOLoss(LossModule):
                 log_prob = surr["log_prob"].detach()
                 entropy += float(_entropy(old, log_prob)) * log_prob.numel()
         del dist, surr
+        if cross_fit:  # each subset's sum, rescaled by its share of the rows, estimates the whole
+            rows_of = [r.stop - r.start for r in chunks]
+            g *= sum(rows_of) / sum(rows_of[0::2])
+            b *= sum(rows_of) / sum(rows_of[1::2])
         # Fisher-vector product of the mean KL(pi_old || pi_theta) at theta_old, on every
         # k-th row (team timestep) only when fvp_subsample = k > 1
         fvp_chunks = chunks if full_fvp else self._row_chunks(batch, stride=self.fvp_subsample)

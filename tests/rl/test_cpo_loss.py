@@ -243,9 +243,9 @@ def test_gradient_isolation():
 @pytest.mark.parametrize("kwargs", [dict(), dict(constrained=False), dict(fvp_subsample=1),
                                     dict(chunk_size=None), dict(lambda_e=0.0, advantage="gae"),
                                     dict(actor="si"), dict(actor="si", fvp_subsample=1),
-                                    dict(actor="si", fisher="analytic")],
+                                    dict(actor="si", fisher="analytic"), dict(cross_fit=True, chunk_size=64)],
                          ids=["cpo_bc", "trpo_bc", "exact_fvp", "one_chunk", "cpo_gae",
-                              "layerwise_fisher", "layerwise_exact_fvp", "analytic_fisher"])
+                              "layerwise_fisher", "layerwise_exact_fvp", "analytic_fisher", "cross_fit"])
 def test_real_update_keeps_the_measured_kl_within_eta(kwargs):
     kwargs = dict(kwargs)
     actor = make_si_actor() if kwargs.pop("actor", None) == "si" else make_actor()
@@ -289,6 +289,33 @@ def test_chunked_update_equals_the_one_chunk_update():
     out = copy.deepcopy(base)(td.clone())
     for key in ("loss_objective", "loss_bc", "loss_cost", "bc_mse", "entropy"):
         torch.testing.assert_close(out[key].detach(), results[0][key], rtol=1e-4, atol=1e-6)
+
+
+def test_cross_fit_on_a_batch_of_two_identical_halves_is_the_plain_update():
+    """g from the even chunk and b from the odd one, each doubled: with the second env a copy
+    of the first (one chunk each), both equal the whole-batch gradients, so every output and
+    the new parameters match the plain update; on a generic batch they differ."""
+    import copy
+
+    actor = make_actor()
+    one = make_batch(actor, b=1, t=48)
+    twin = torch.cat([one, one.clone()], 0)  # [2, 48]: env 1 repeats env 0
+    base = make_loss(actor, lambda_e=0.2, chunk_size=48)  # one env (48 rows) per chunk
+    outs, states = [], []
+    for cross_fit in (False, True):
+        loss = copy.deepcopy(base)
+        loss.cross_fit = cross_fit
+        outs.append(loss.update(twin.clone(), fit_critics=False))
+        states.append([p.detach().clone() for p in loss.actor_network.parameters()])
+    for key in ("q", "r", "s", "lambda", "nu", "kl", "cpo_case", "step_fraction"):
+        torch.testing.assert_close(outs[0][key], outs[1][key], rtol=1e-4, atol=1e-7)
+    for p, q in zip(*states):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+    generic = make_batch(actor, b=2, t=48)
+    r = [copy.deepcopy(base) for _ in range(2)]
+    r[1].cross_fit = True
+    assert float(r[0].update(generic.clone(), fit_critics=False)["r"]) != pytest.approx(
+        float(r[1].update(generic.clone(), fit_critics=False)["r"]), rel=1e-3)
 
 
 def test_rejected_step_restores_the_actor_bit_for_bit_and_critic_fits_touch_only_critics(

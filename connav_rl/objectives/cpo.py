@@ -47,7 +47,9 @@ Equations (paper = Li, Jie, Kong and Cheng, ``reference/paper.tex``):
 * Critics, Eq. (11): ``L_V = mean (V(o_t) - sum_l gamma^l r_{t+l})^2``, the discounted
   return bootstrapped with V only where the batch cuts an episode or it is truncated
   (TorchRL's ``vec_td1_return_estimate``), minimised by `torch.optim.LBFGS` with step size
-  0.1 (Table II); V_c the same with the cost and gamma_c.
+  0.1 (Table II) as the first trial of a strong-Wolfe line search, on targets standardised
+  by the critic's output normalisation (`connav_rl.models.ValueNet.renormalize`); V_c the
+  same with the cost and gamma_c.
 
 Batch layout: a TensorDict with batch dims ``[*B, T]``, time last (what TorchRL collectors
 produce), with the usual ``"next"`` sub-tensordict. Per-robot entries may carry extra
@@ -299,8 +301,8 @@ class CPOLoss(LossModule):
             the critics, not just the time.
         critic_history: L-BFGS ``history_size``.
         cross_fit: experimental (off by default, not the paper's method): estimate ``g`` on
-            the even actor chunks and ``b`` on the odd ones (each scaled by 2), so that
-            ``r = g.H^-1.b`` has no same-sample terms. On connav batches the reward and cost
+            the even actor chunks and ``b`` on the odd ones (each rescaled to the whole batch), so
+            that ``r = g.H^-1.b`` has no same-sample terms. On connav batches the reward and cost
             advantages are anti-correlated per sample (reaching the goal ends the cost), which
             with same-sample estimates biases r negative and keeps the constraint inactive
             (``results/diagnostics``). Needs at least two chunks.

@@ -1,14 +1,16 @@
-"""Play one connav episode with the scripted go-to-goal controller and save it as a GIF.
+"""Play one connav episode (scripted go-to-goal, or a trained policy) and save it as a GIF.
 
 Usage::
 
     python -m connav_env.demo [--n-robots 4] [--seed 0] [--split test] [--out demo.gif]
-                              [--max-steps 300] [--map-index K] [--fps 10]
+                              [--max-steps 300] [--map-index K] [--fps 10] [--policy scripted]
 
 The episode runs in ``connav_env.parallel_env(render_mode="rgb_array", ...)``, driven by
-`connav_env.controllers.go_to_goal`; every frame (the first observation's and one per
-step) goes into the GIF. It prints the outcome (success, collision or timeout), the
-number of steps, and whether the communication graph stayed connected throughout.
+`connav_env.controllers.go_to_goal` or, with ``--policy shipped|expert|<run dir or .pt>``,
+by a trained policy (`connav_rl.policies.load_policy`: needs the ``rl`` extra; the env then
+takes the constants the policy was trained with); every frame (the first observation's and
+one per step) goes into the GIF. It prints the outcome (success, collision or timeout),
+the number of steps, and whether the communication graph stayed connected throughout.
 Needs the ``render`` extra (pillow).
 """
 
@@ -25,8 +27,8 @@ from .render import save_gif
 
 
 def run_episode(env, seed: int | None = None, map_index: int | None = None,
-                frames: list | None = None) -> dict:
-    """Play one episode of a connav `ParallelEnv` with `go_to_goal`.
+                frames: list | None = None, policy=None) -> dict:
+    """Play one episode of a connav `ParallelEnv` with `go_to_goal` (or ``policy``).
 
     Args:
         env: a ``connav_env.parallel_env(...)``; made with ``render_mode="rgb_array"``
@@ -35,6 +37,8 @@ def run_episode(env, seed: int | None = None, map_index: int | None = None,
         map_index: play map k of the env's map range (``options={"map_index": k}``);
             None draws one from the seed.
         frames: if a list, the rendered frames are appended to it.
+        policy: team observations ``[1, N, D]`` -> actions ``[1, N, 2]`` (e.g. a
+            `connav_rl.policies.load_policy` result); None: `go_to_goal`.
 
     Returns:
         ``{"outcome": "success" | "collision" | "timeout", "steps": int,
@@ -49,7 +53,9 @@ def run_episode(env, seed: int | None = None, map_index: int | None = None,
         frames.append(env.render())
     steps, total, collided, in_goal = 0, 0.0, False, False
     while env.agents:
-        act = go_to_goal(np.stack([obs[a] for a in agents]), env.cfg).astype(np.float32)
+        team = np.stack([obs[a] for a in agents])
+        act = go_to_goal(team, env.cfg) if policy is None else np.asarray(policy(team[None]))[0]
+        act = act.astype(np.float32)
         obs, rewards, _, _, infos = env.step(dict(zip(agents, act)))
         steps += 1
         total += float(np.mean([rewards[a] for a in agents]))
@@ -78,15 +84,30 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--max-steps", type=int, default=300,
                         help="steps before truncation (default 300)")
     parser.add_argument("--fps", type=float, default=10.0, help="GIF frame rate (default 10)")
+    parser.add_argument("--policy", default="scripted",
+                        help="scripted (default), shipped, expert, or a run directory / checkpoint.pt "
+                             "/ policy.pt (those need the rl extra)")
     args = parser.parse_args(argv)
 
     from . import parallel_env
 
+    policy, env_kwargs = None, {}
+    if args.policy != "scripted":
+        try:
+            from connav_rl.policies import load_policy
+        except ImportError:
+            parser.error(f"--policy {args.policy} needs the training stack: pip install 'connav_env[rl]'")
+        try:
+            policy = load_policy(args.policy, args.n_robots)
+        except ValueError as err:
+            parser.error(f"--policy: {err}")
+        env_kwargs = {k: v for k, v in policy.env_kwargs.items() if k != "max_cycles"}
     env = parallel_env(render_mode="rgb_array", n_robots=args.n_robots, split=args.split,
-                       max_cycles=args.max_steps)
+                       max_cycles=args.max_steps, **env_kwargs)
     frames: list = []
     try:
-        summary = run_episode(env, seed=args.seed, map_index=args.map_index, frames=frames)
+        summary = run_episode(env, seed=args.seed, map_index=args.map_index, frames=frames,
+                              policy=policy)
     finally:
         env.close()
     path = save_gif(frames, args.out, fps=args.fps)

@@ -256,3 +256,19 @@ def test_each_bad_option_is_named(option, message):
 def test_the_defaults_and_a_large_fresh_range_pass_the_checks():
     ev.validate_eval(_cfg())
     ev.validate_eval(_cfg(map_seed=500_000, n_maps=200, gif_map=199))  # no cap off the built-in split
+
+
+def test_the_demo_plays_a_trained_policy_like_the_evaluation(tmp_path, capsys):
+    """``python -m connav_env.demo --policy expert``: the same episode as `evaluate` on map 0."""
+    from connav_env import demo
+
+    summary = demo.main(["--policy", "expert", "--n-robots", "3", "--map-index", "0",
+                         "--max-steps", "60", "--out", str(tmp_path / "team.gif")])
+    direct = evaluate(policies.load_policy("expert", 3), n_robots=3, n_maps=1, max_cycles=60)["episodes"][0]
+    assert (summary["outcome"], summary["steps"], summary["map_seed"]) == (
+        direct["outcome"], direct["steps"], direct["map_seed"])
+    assert summary["return"] == pytest.approx(direct["return"], rel=1e-9)
+    assert summary["connected"] == direct["connected"]
+    with pytest.raises(SystemExit):
+        demo.main(["--policy", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.gif")])
+    assert "--policy" in capsys.readouterr().err

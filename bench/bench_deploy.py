@@ -22,12 +22,10 @@ Prints a table (median, 90th and 99th percentile, microseconds) and writes JSON 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -35,6 +33,8 @@ from importlib.util import find_spec
 from pathlib import Path
 
 import numpy as np
+
+from bench import write_result
 
 DEFAULT_JSON = os.path.join(os.path.dirname(__file__), "results_deploy.json")
 N_ROBOTS = 4
@@ -143,10 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{name:<{width}}  {t['median_us']:9.1f} {t['p90_us']:7.1f} {t['p99_us']:7.1f}")
     print(f"load average before/after: {res['loadavg_before'][0]:.2f} / {res['loadavg_after'][0]:.2f}")
     if args.json:
-        res["command"] = "python -m bench.bench_deploy " + " ".join(argv if argv is not None else sys.argv[1:])
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2)
-        print(f"wrote {args.json}")
+        write_result(res, args.json, "bench.bench_deploy", argv)
     return res
 
 

@@ -26,12 +26,12 @@ them as JSON (default ``bench/results_update.json``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
-import sys
 import time
+
+from bench import write_result
 
 DEFAULT_JSON = os.path.join(os.path.dirname(__file__), "results_update.json")
 
@@ -192,11 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"  load average before/after: {res['loadavg_before'][0]:.2f} / "
           f"{res['loadavg_after'][0]:.2f}")
     if args.json:
-        res["command"] = "python -m bench.bench_update " + " ".join(
-            argv if argv is not None else sys.argv[1:])
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2)
-        print(f"wrote {args.json}")
+        write_result(res, args.json, "bench.bench_update", argv)
     return res
 
 

@@ -29,7 +29,9 @@ The controller is stateless, decentralised and ignores o_v. It does not plan: it
 get stuck in dead ends and does not guarantee connectivity. On the 100 test maps
 (``connav_env.evaluation.evaluate(lambda o: go_to_goal(o, cfg), n_robots=N)``) it
 reached success / connectivity rates of 1.00 / 1.00 for N = 1, 0.96 / 0.87 for N = 4
-and 0.96 / 0.90 for N = 6 when written, without a collision; for N >= 8 it mostly times
+and 0.96 / 0.90 for N = 6 when written (with R_g = 0.8 m), without a collision; with
+R_g = 1.0 m, ``make results`` gives 0.98 / 0.91 for N = 4
+(``results/eval/reference/scripted_n4.json``). For N >= 8 it mostly times
 out with one or two robots left outside the zone, as the robots must then pack into
 R_g - R_r almost touching.
 """

@@ -103,6 +103,7 @@ class AlgoConfig:
         cg_iters: conjugate-gradient iterations.
         advantage: ``td0`` (Algorithm 1) or ``gae``.
         gae_lambda: lambda of GAE.
+        cost_gae_lambda: lambda of GAE for the cost advantages; None: ``gae_lambda``.
         fvp_subsample: Fisher-vector product on every k-th team timestep (an
             approximation of the Fisher only; g, b and the line search's KL use the
             whole batch). 5: the CPO reference code's ``subsample_factor=0.2`` and
@@ -111,6 +112,9 @@ class AlgoConfig:
             (all exact; see `connav_rl.objectives.fisher`).
         cross_fit: experimental, off (not the paper's method): g and b from disjoint halves
             of the batch (`CPOLoss`'s ``cross_fit``).
+        lagrangian_lr: experimental, 0 = off (not the paper's method): with
+            ``constrained: false``, a Lagrangian cost penalty with this dual-ascent rate per
+            unit of ``J_c - d`` (`CPOLoss`'s ``lagrangian_lr``; algo ``trpo_lag_bc``).
     """
 
     name: str = "cpo_bc"
@@ -127,9 +131,11 @@ class AlgoConfig:
     cg_iters: int = 10
     advantage: str = "gae"
     gae_lambda: float = 0.95
+    cost_gae_lambda: float | None = None
     fvp_subsample: int = 5
     fisher: str = "auto"
     cross_fit: bool = False
+    lagrangian_lr: float = 0.0
 
 
 @dataclass
@@ -172,8 +178,8 @@ def validate_train(cfg) -> None:
     _check_keys(cfg.logger, LoggerConfig, "logger.")
     if "n_robots" in cfg.env:
         raise ConfigError("env.n_robots is not an option; set n_robots")
-    if cfg.algo.name not in ("cpo", "trpo_bc", "cpo_bc", "trpo", "custom"):
-        raise ConfigError(f"algo must be cpo, trpo_bc or cpo_bc, got {cfg.algo.name!r}")
+    if cfg.algo.name not in ("cpo", "trpo_bc", "cpo_bc", "trpo", "trpo_lag_bc", "custom"):
+        raise ConfigError(f"algo must be cpo, trpo_bc, cpo_bc or trpo_lag_bc, got {cfg.algo.name!r}")
     if cfg.n_robots < 2:
         raise ConfigError(f"n_robots must be >= 2 for a connectivity task, got {cfg.n_robots}")
     for name in ("total_frames", "num_envs", "checkpoint_every", "threads"):
@@ -196,6 +202,15 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"algo.fisher must be auto, layerwise, analytic or autograd, got {algo.fisher!r}")
     if algo.advantage not in ("td0", "gae"):
         raise ConfigError(f"algo.advantage must be td0 or gae, got {algo.advantage!r}")
+    for name in ("gae_lambda", "cost_gae_lambda"):
+        value = getattr(algo, name)
+        if value is not None and not 0 <= value <= 1:
+            raise ConfigError(f"algo.{name} must be in [0, 1], got {value}")
+    if not algo.lagrangian_lr >= 0:
+        raise ConfigError(f"algo.lagrangian_lr must be >= 0, got {algo.lagrangian_lr}")
+    if algo.lagrangian_lr > 0 and algo.constrained:
+        raise ConfigError("algo.lagrangian_lr > 0 needs algo.constrained=false (the penalty replaces "
+                          "the CPO constraint; algo=trpo_lag_bc)")
     if cfg.env.split not in ("train", "test", "random"):
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:

@@ -95,9 +95,11 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         make_critic(env_cfg, "cost_value"), lambda_e=algo.lambda_e,
         constrained=algo.constrained, max_kl=algo.max_kl, cost_limit=algo.cost_limit,
         gamma=algo.gamma, gamma_c=algo.gamma_c, damping=algo.damping, cg_iters=algo.cg_iters,
-        advantage=algo.advantage, gae_lambda=algo.gae_lambda, fvp_subsample=algo.fvp_subsample,
+        advantage=algo.advantage, gae_lambda=algo.gae_lambda,
+        cost_gae_lambda=algo.cost_gae_lambda, fvp_subsample=algo.fvp_subsample,
         fisher=algo.fisher,
         critic_lr=algo.critic_lr, critic_iters=algo.critic_iters, cross_fit=algo.cross_fit,
+        lagrangian_lr=algo.lagrangian_lr,
     )
     loss.set_keys(**CONNAV_KEYS)
     expert = None
@@ -125,7 +127,8 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
                 "expected_improvement": "expected_improvement",
                 "surrogate_improvement": "surrogate_improvement",
                 "cost_surrogate_change": "cost_surrogate_change",
-                "predicted_cost_change": "predicted_cost_change"}
+                "predicted_cost_change": "predicted_cost_change",
+                "lagrange_multiplier": "lagrange_multiplier"}
 """`CPOLoss.update` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
 batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean cost of the
 episodes that ended."""
@@ -135,6 +138,13 @@ def _json_row(row: dict) -> str:
     """A metrics row as strict JSON (non-finite numbers become null)."""
     return json.dumps({k: v if not isinstance(v, float) or math.isfinite(v) else None
                        for k, v in row.items()})
+
+
+def _with_added_defaults(saved, default):
+    """``saved`` with the schema options added after it was written set to their defaults."""
+    if not isinstance(saved, dict) or not isinstance(default, dict):
+        return saved
+    return {**{k: v for k, v in default.items() if k not in saved}, **saved}
 
 
 def _resume_state(cfg: DictConfig, metrics_path: Path) -> dict:
@@ -155,8 +165,9 @@ def _resume_state(cfg: DictConfig, metrics_path: Path) -> dict:
     state = runlog.load_checkpoint(ckpt)
     saved = state.get("config", {})
     now = OmegaConf.to_container(cfg, resolve=True)
+    defaults = OmegaConf.to_container(OmegaConf.structured(configs.TrainConfig), resolve=True)
     for key in RESUME_MUST_MATCH:
-        if key in saved and saved[key] != now[key]:
+        if key in saved and _with_added_defaults(saved[key], defaults[key]) != now[key]:
             raise configs.ConfigError(f"resume: the checkpoint was trained with {key}={saved[key]}, "
                                       f"this run has {key}={now[key]}; pass the run's options")
     src = ckpt.parent / "metrics.jsonl"

@@ -238,6 +238,24 @@ class _Batch:
     stats: _EpisodeStats | None = None
 
 
+def lagrangian_step(multiplier: float, episode_cost: float, cost_limit: float, lr: float) -> float:
+    """Dual ascent on the Lagrange multiplier of ``J_c <= d``: ``max(0, kappa + lr (J_c - d))``."""
+    return max(0.0, multiplier + lr * (episode_cost - cost_limit))
+
+
+def penalized_advantage(adv: torch.Tensor, cost_adv: torch.Tensor, multiplier: float) -> torch.Tensor:
+    """The Lagrangian's advantage ``(A - kappa A_c / std(A_c)) / (1 + kappa)``, any shape.
+
+    Args:
+        adv: ``[*]`` reward advantages (already standardised).
+        cost_adv: ``[*']`` cost advantages, broadcastable to ``adv`` (team entries too).
+        multiplier: kappa >= 0.
+    """
+    cost_adv = _expand_like(cost_adv, adv)
+    cost_adv = (cost_adv - cost_adv.mean()) / (cost_adv.std() + 1e-8) if cost_adv.numel() > 1 else cost_adv * 0
+    return (adv - multiplier * cost_adv) / (1.0 + multiplier)
+
+
 def _sum_kl(old: D.Distribution, new: D.Distribution, sample_shape: torch.Size,
             action: torch.Tensor | None = None) -> torch.Tensor:
     """Sum over the samples of ``KL(old || new)`` (see `mean_kl`)."""
@@ -272,6 +290,8 @@ class CPOLoss(LossModule):
         cg_iters: CG iterations per solve.
         advantage: ``"td0"`` (Algorithm 1) or ``"gae"``.
         gae_lambda: lambda of GAE.
+        cost_gae_lambda: lambda of the cost advantages' GAE (``advantage="gae"`` only);
+            None: ``gae_lambda``. 0 is the one-step TD of Algorithm 1 for the cost alone.
         normalize_advantage: standardise A over the batch.
         center_cost_advantage: subtract the batch mean of A_c (no scaling).
         backtrack_coeff: line-search shrink factor.
@@ -306,6 +326,14 @@ class CPOLoss(LossModule):
             advantages are anti-correlated per sample (reaching the goal ends the cost), which
             with same-sample estimates biases r negative and keeps the constraint inactive
             (``results/diagnostics``). Needs at least two chunks.
+        lagrangian_lr: experimental (0 = off; not the paper's method): with
+            ``constrained=False``, a Lagrangian penalty instead of the CPO constraint. Each
+            `update` first raises the multiplier by dual ascent on the measured cost,
+            ``kappa <- max(0, kappa + lagrangian_lr (J_c - d))`` (`lagrangian_step`), then
+            the TRPO step follows the penalised advantages
+            ``(A - kappa A_c / std(A_c)) / (1 + kappa)`` (`penalized_advantage`; A
+            standardised, A_c centred), while the BC term keeps its weight. The multiplier
+            is the buffer ``lagrange_multiplier`` (saved in the state dict).
         critic_line_search: L-BFGS ``line_search_fn``: ``"strong_wolfe"`` (default; the
             step ``critic_lr`` is then the line search's first trial, as in the scipy
             L-BFGS that rllab-era code used) or None (every step is exactly ``critic_lr``
@@ -375,6 +403,7 @@ class CPOLoss(LossModule):
         cg_iters: int = 10,
         advantage: str = "td0",
         gae_lambda: float = 0.95,
+        cost_gae_lambda: float | None = None,
         normalize_advantage: bool = True,
         center_cost_advantage: bool = True,
         backtrack_coeff: float = 0.8,
@@ -387,12 +416,14 @@ class CPOLoss(LossModule):
         critic_history: int = 10,
         critic_line_search: str | None = "strong_wolfe",
         cross_fit: bool = False,
+        lagrangian_lr: float = 0.0,
     ) -> None:
         if constrained and cost_critic_network is None:
             raise ValueError("constrained=True needs a cost_critic_network")
         for name, value, lo, hi in (
             ("gamma", gamma, 0.0, 1.0), ("gamma_c", gamma_c, 0.0, 1.0),
             ("gae_lambda", gae_lambda, 0.0, 1.0),
+            ("cost_gae_lambda", gae_lambda if cost_gae_lambda is None else cost_gae_lambda, 0.0, 1.0),
         ):
             if not lo <= value <= hi:
                 raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
@@ -400,6 +431,11 @@ class CPOLoss(LossModule):
             raise ValueError(f"max_kl must be a positive finite number, got {max_kl!r}")
         if lambda_e < 0 or damping < 0 or cost_limit < 0:
             raise ValueError("lambda_e, damping and cost_limit must be >= 0")
+        if not (lagrangian_lr >= 0 and math.isfinite(lagrangian_lr)):
+            raise ValueError(f"lagrangian_lr must be a finite number >= 0, got {lagrangian_lr!r}")
+        if lagrangian_lr > 0 and (constrained or cost_critic_network is None):
+            raise ValueError("lagrangian_lr > 0 needs constrained=False (the penalty replaces the CPO "
+                             "constraint) and a cost_critic_network")
         if advantage not in ("td0", "gae"):
             raise ValueError(f"advantage must be 'td0' or 'gae', got {advantage!r}")
         if fisher not in FISHER_KINDS:
@@ -421,12 +457,16 @@ class CPOLoss(LossModule):
         self.cg_iters = int(cg_iters)
         self.advantage_mode = advantage
         self.gae_lambda = float(gae_lambda)
+        self.cost_gae_lambda = None if cost_gae_lambda is None else float(cost_gae_lambda)
         self.normalize_advantage = bool(normalize_advantage)
         self.center_cost_advantage = bool(center_cost_advantage)
         self.backtrack_coeff = float(backtrack_coeff)
         self.max_backtracks = int(max_backtracks)
         self.fvp_subsample = int(fvp_subsample)
         self.cross_fit = bool(cross_fit)
+        self.lagrangian_lr = float(lagrangian_lr)
+        if self.lagrangian_lr > 0:  # only then, so that other checkpoints keep their keys
+            self.register_buffer("lagrange_multiplier", torch.zeros(()))
         self.fisher = fisher
         self.last_fisher: str | None = None
         self._fisher_auto: str | None = None  # what "auto" resolved to for this actor
@@ -537,24 +577,26 @@ class CPOLoss(LossModule):
         nxt = tensordict.get("next")
         done = nxt.get(tk.done)
         terminated = nxt.get(tk.terminated)
-        jobs = [(self.critic_network, tk.value, nxt.get(tk.reward), self.gamma,
+        jobs = [(self.critic_network, tk.value, nxt.get(tk.reward), self.gamma, self.gae_lambda,
                  tk.advantage, tk.value_target)]
         if self._has_cost:
+            cost_lambda = self.gae_lambda if self.cost_gae_lambda is None else self.cost_gae_lambda
             jobs.append((self.cost_critic_network, tk.cost_value, nxt.get(tk.cost),
-                         self.gamma_c, tk.cost_advantage, tk.cost_value_target))
+                         self.gamma_c, cost_lambda, tk.cost_advantage, tk.cost_value_target))
         with torch.no_grad():
-            for critic, vkey, signal, gamma, akey, tkey in jobs:
+            for critic, vkey, signal, gamma, lmbda, akey, tkey in jobs:
                 value = self._values(critic, vkey, tensordict)
                 next_value = self._values(critic, vkey, nxt)
                 signal = _expand_like(signal.to(value.dtype), value)
                 d = _expand_like(done, value)
                 term = _expand_like(terminated, value)
-                if self.advantage_mode == "td0":
+                if self.advantage_mode == "td0" or lmbda == 0.0:  # GAE(0) is the TD error;
+                    # TorchRL's vectorised GAE fails on lambda = 0 (torchrl 0.14.1)
                     # A = r + gamma (1 - terminated) V(o') - V(o)   (Algorithm 1, line 12)
                     adv = td0_advantage_estimate(gamma, value, next_value, signal, d, term)
                 else:
                     adv, _ = vec_generalized_advantage_estimate(
-                        gamma, self.gae_lambda, value, next_value, signal, d, term,
+                        gamma, lmbda, value, next_value, signal, d, term,
                         time_dim=time_dim)
                 # Eq. (11) target: sum_l gamma^l r_{t+l}, bootstrapped at cuts / truncation.
                 target = vec_td1_return_estimate(gamma, next_value, signal, d, term,
@@ -621,6 +663,9 @@ class CPOLoss(LossModule):
         sample_shape = adv.shape[:-1]
         if self.normalize_advantage and adv.numel() > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        if self.lagrangian_lr > 0:
+            adv = penalized_advantage(adv, tensordict.get(tk.cost_advantage).detach(),
+                                      float(self.lagrange_multiplier))
         action = tensordict.get(tk.action)
         if action.requires_grad:
             raise RuntimeError(f"the stored {tk.action} requires grad")
@@ -880,6 +925,10 @@ class CPOLoss(LossModule):
             timings[name] = clock[-1] - clock[-2]
 
         self.compute_advantages(tensordict)
+        if self.lagrangian_lr > 0:
+            measured = self.episode_stats(tensordict).episode_cost if episode_cost is None else episode_cost
+            self.lagrange_multiplier.fill_(lagrangian_step(float(self.lagrange_multiplier), measured,
+                                                           self.cost_limit, self.lagrangian_lr))
         batch = self._prepare(tensordict)
         lap("time_advantages")
         if episode_cost is not None and self._has_cost:
@@ -961,6 +1010,8 @@ class CPOLoss(LossModule):
             "bc_mse": totals["bc"],
             "entropy": entropy / batch.n_samples,
         }
+        if self.lagrangian_lr > 0:
+            out["lagrange_multiplier"] = float(self.lagrange_multiplier)
         if self._has_cost:
             out["loss_cost"] = totals["cost_surrogate"]
             out["episode_cost"] = batch.stats.episode_cost
@@ -1002,4 +1053,4 @@ def cpo_update(loss_module: CPOLoss, tensordict: TensorDictBase, **kwargs) -> Te
 
 
 __all__ = ["CONNAV_KEYS", "FISHER_KINDS", "CPOCase", "CPOLoss", "cpo_update", "flat_params",
-           "mean_kl", "set_flat_params"]
+           "lagrangian_step", "mean_kl", "penalized_advantage", "set_flat_params"]

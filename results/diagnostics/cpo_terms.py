@@ -37,19 +37,11 @@ def main() -> None:
     parser.add_argument("run")
     parser.add_argument("--batches", type=int, default=3)
     args = parser.parse_args()
-    from connav_rl import runlog
-
-    runlog.set_threads(1)
-    from omegaconf import OmegaConf
-    from torchrl.collectors import Collector
-
-    from connav_rl.train import build
+    from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
-    cfg = OmegaConf.load(run / "config.yaml")
-    runlog.setup_process(1, cfg.seed + 12345)
-    env, loss, expert = build(cfg)
-    loss.load_state_dict(runlog.load_checkpoint(run / "checkpoint.pt")["loss"])
+    cfg, env, loss, expert = load_run(run, 12345)
+    from torchrl.collectors import Collector
     collector = Collector(env, loss.actor_network, frames_per_batch=cfg.algo.frames_per_batch,
                           total_frames=cfg.algo.frames_per_batch * args.batches,
                           auto_register_policy_transforms=False)

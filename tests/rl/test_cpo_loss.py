@@ -160,6 +160,94 @@ def test_gae_option_uses_torchrl_gae():
     torch.testing.assert_close(td["advantage"], adv)
 
 
+def test_cost_gae_lambda_sets_the_cost_estimator_alone():
+    """cost_gae_lambda=0: reward advantages GAE(0.9), cost advantages the one-step TD error."""
+    from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
+
+    actor = make_actor()
+    loss = make_loss(actor, advantage="gae", gae_lambda=0.9, cost_gae_lambda=0.0)
+    td = make_batch(actor)
+    loss.compute_advantages(td)
+    nxt = td["next"]
+    with torch.no_grad():
+        v = loss.critic_network(td.select("observation").copy())["state_value"]
+        nv = loss.critic_network(nxt.select("observation").copy())["state_value"]
+        vc = loss.cost_critic_network(td.select("observation").copy())["cost_value"]
+        nvc = loss.cost_critic_network(nxt.select("observation").copy())["cost_value"]
+    adv, _ = vec_generalized_advantage_estimate(
+        0.99, 0.9, v, nv, nxt["reward"], nxt["done"], nxt["terminated"], time_dim=1)
+    torch.testing.assert_close(td["advantage"], adv)
+    # by hand: A_c = c + gamma_c (1 - terminated) V_c(o') - V_c(o)
+    td_error = nxt["cost"] + 0.999 * (~nxt["terminated"]).float() * nvc - vc
+    torch.testing.assert_close(td["cost_advantage"], td_error)
+    # None follows gae_lambda for both
+    same = make_loss(actor, advantage="gae", gae_lambda=0.9)
+    same.cost_critic_network.load_state_dict(loss.cost_critic_network.state_dict())
+    same.compute_advantages(td2 := make_batch(actor))
+    cadv, _ = vec_generalized_advantage_estimate(
+        0.999, 0.9, vc, nvc, nxt["cost"], nxt["done"], nxt["terminated"], time_dim=1)
+    torch.testing.assert_close(td2["cost_advantage"], cadv)
+    with pytest.raises(ValueError, match="cost_gae_lambda"):
+        make_loss(actor, cost_gae_lambda=1.5)
+
+
+def test_lagrangian_step_and_penalized_advantage_by_hand():
+    from connav_rl.objectives.cpo import lagrangian_step, penalized_advantage
+
+    assert lagrangian_step(0.5, 30.1, 0.1, 0.01) == pytest.approx(0.8)  # 0.5 + 0.01 * 30
+    assert lagrangian_step(0.1, 0.0, 0.1, 2.0) == 0.0  # never below zero
+    adv, cadv = torch.tensor([1.0, -1.0]), torch.tensor([2.0, 0.0])
+    torch.testing.assert_close(penalized_advantage(adv, cadv, 0.0), adv)
+    h = 1 / math.sqrt(2)  # A_c centred [1, -1], divided by its std sqrt(2)
+    torch.testing.assert_close(penalized_advantage(adv, cadv, 1.0), torch.tensor([(1 - h) / 2, (-1 + h) / 2]))
+    team = torch.tensor([[[2.0]], [[0.0]]])  # a team entry [T, 1, 1] broadcast over 3 robots
+    out = penalized_advantage(torch.zeros(2, 3, 1), team, 3.0)
+    z = 1 / math.sqrt(6 / 5)  # the 6 broadcast entries, centred to +-1, std sqrt(6 / 5)
+    torch.testing.assert_close(out, torch.tensor([-3 * z / 4, 3 * z / 4]).view(2, 1, 1).expand(2, 3, 1))
+
+
+def test_lagrangian_update_raises_the_multiplier_and_steps_on_the_penalised_advantages():
+    actor = make_actor()
+    with pytest.raises(ValueError, match="lagrangian_lr"):
+        make_loss(actor, lagrangian_lr=0.1)  # constrained=True: the penalty or CPO, not both
+    assert "lagrange_multiplier" not in make_loss(actor, constrained=False).state_dict()
+    lag = make_loss(actor, constrained=False, lagrangian_lr=0.5, cost_limit=0.1)
+    ref = make_loss(make_actor(), constrained=False, normalize_advantage=False)
+    ref.actor_network.load_state_dict(actor.state_dict())
+    batch = make_batch(actor, b=8, t=64)
+    j_c = lag.episode_stats(batch).episode_cost
+    kappa = 0.5 * (j_c - 0.1)  # one dual-ascent step from 0
+    assert kappa > 0
+    lag.compute_advantages(batch)
+    adv = batch["advantage"]
+    manual = batch.clone()
+    manual["advantage"] = penalized_advantage_reference(
+        (adv - adv.mean()) / (adv.std() + 1e-8), batch["cost_advantage"], kappa)
+    out = lag.update(batch, fit_critics=False)
+    assert float(out["lagrange_multiplier"]) == pytest.approx(kappa)
+    assert float(lag.state_dict()["lagrange_multiplier"]) == pytest.approx(kappa)
+    assert int(out["cpo_case"]) == CPOCase.TRPO and bool(out["step_accepted"])
+    # the same TRPO update on the hand-made advantages lands on the same parameters
+    ref.compute_advantages = lambda td: td  # keep them
+    ref.update(manual, fit_critics=False)
+    moved = False
+    for p_lag, p_ref, p0 in zip(lag.actor_network.parameters(), ref.actor_network.parameters(),
+                                make_actor().parameters(), strict=True):
+        torch.testing.assert_close(p_lag, p_ref, rtol=1e-4, atol=1e-6)
+        moved |= not torch.equal(p_lag, p0)
+    assert moved
+
+
+def penalized_advantage_reference(adv, cadv, kappa):
+    """float64 reference of the penalised advantage (element loops, no broadcasting helper)."""
+    a = adv.double().flatten().tolist()
+    c = cadv.double().expand_as(adv).flatten().tolist()
+    mean = sum(c) / len(c)
+    std = math.sqrt(sum((x - mean) ** 2 for x in c) / (len(c) - 1))
+    out = [(ai - kappa * (ci - mean) / (std + 1e-8)) / (1 + kappa) for ai, ci in zip(a, c, strict=True)]
+    return torch.tensor(out, dtype=adv.dtype).view_as(adv)
+
+
 def test_episode_statistics_count_episodes_and_discount_inside_each_episode():
     loss = make_loss(gamma_c=0.9)
     cost = torch.tensor([[1.0, 1.0, 0.0, 1.0, 1.0], [0.0, 1.0, 0.0, 0.0, 1.0]])

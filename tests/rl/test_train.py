@@ -99,7 +99,9 @@ def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> lis
         assert row["train/episode_cost"] >= 0 and row["timesteps_per_s"] > 0
         assert row["train/kl"] >= 0
         # CPOCase: 0-3 are the CPO cases, 4 the TRPO step
-        assert row["train/cpo_case"] == 4 if algo == "trpo_bc" else row["train/cpo_case"] in (0, 1, 2, 3)
+        trpo = algo in ("trpo_bc", "trpo_lag_bc")
+        assert row["train/cpo_case"] == 4 if trpo else row["train/cpo_case"] in (0, 1, 2, 3)
+        assert ("train/lagrange_multiplier" in row) == (algo == "trpo_lag_bc")
         # travel time is reported exactly when some episode of the batch succeeded
         assert ("train/travel_time" in row) == (row["train/success_rate"] > 0)
     return rows
@@ -116,7 +118,7 @@ def expert_path(tmp_path_factory) -> Path:
 # ---------------------------------------------------------------------------- smoke runs
 
 
-@pytest.mark.parametrize("algo", ["cpo", "trpo_bc", "cpo_bc"])
+@pytest.mark.parametrize("algo", ["cpo", "trpo_bc", "cpo_bc", "trpo_lag_bc"])
 def test_smoke_run_of_each_algo_writes_the_artifacts(algo, tmp_path, expert_path):
     run_dir = tmp_path / "run"
     args = [f"algo={algo}", "total_frames=256", *TINY, f"hydra.run.dir={run_dir}"]
@@ -300,6 +302,16 @@ def test_resume_in_place_drops_the_rows_after_the_checkpoint(tmp_path):
     assert _rows(elsewhere.parent) == rows[:2] and _rows(tmp_path) == rows[:2]
 
 
+def test_resume_accepts_a_checkpoint_older_than_a_new_option_at_its_default(tmp_path):
+    saved = OmegaConf.to_container(_compose("algo=cpo"), resolve=True)
+    del saved["algo"]["cost_gae_lambda"]  # a checkpoint written before the option existed
+    runlog.save_checkpoint(tmp_path / "checkpoint.pt", {"updates": 1, "frames": 64, "config": saved})
+    assert _resume_state(_compose("algo=cpo", f"resume={tmp_path}"), tmp_path / "m.jsonl")["updates"] == 1
+    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
+        _resume_state(_compose("algo=cpo", "algo.cost_gae_lambda=0.5", f"resume={tmp_path}"),
+                      tmp_path / "m.jsonl")
+
+
 def test_resume_rejects_another_task_or_a_missing_checkpoint(tmp_path):
     saved = OmegaConf.to_container(_compose("algo=cpo", "n_robots=3"), resolve=True)
     runlog.save_checkpoint(tmp_path / "checkpoint.pt", {"updates": 1, "frames": 64, "config": saved})
@@ -392,6 +404,8 @@ BAD = {
     "foo=1": "foo",
     "+foo=1": "foo",
     "n_robots=abc": "n_robots",
+    "algo.lagrangian_lr=0.01": "algo.lagrangian_lr",  # with algo=cpo_bc (constrained)
+    "algo.cost_gae_lambda=1.5": "algo.cost_gae_lambda",
 }
 
 

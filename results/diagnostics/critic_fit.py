@@ -1,0 +1,83 @@
+"""How well do the critics predict returns of fresh batches, and what fit recipe does better?
+
+Usage (repository root): ``python results/diagnostics/critic_fit.py results/runs/cpo_bc_n3_s0
+[--batches 8] [--held-out 2]`` writes ``results/diagnostics/critics_<run name>.json``.
+
+The run's final policy collects ``--batches`` batches (training maps, the run's config); the
+Eq. (11) targets come from `CPOLoss.compute_advantages` with the run's critics. The last
+``--held-out`` batches are never fitted on. Rows:
+
+* ``as trained``: the run's critics, explained variance ``1 - Var(target - V) / Var(target)``
+  on the held-out batches;
+* one row per recipe ``(L-BFGS iterations, batches fitted on)``: a copy of the run's critic
+  (a warm start, as in training) fitted by `CPOLoss._fit_critic` on the first ``k`` batches
+  pooled, with its EV on those batches (``ev_fit``) and on the held-out ones (``ev_held_out``).
+  ``(20, 1)`` is what one training update does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from pathlib import Path
+
+RECIPES = ((20, 1), (20, 4), (100, 1), (100, 4), (100, 6))
+
+
+def explained_variance(value, target) -> float:
+    """``1 - Var(target - value) / Var(target)`` over all entries."""
+    return float(1 - (target - value).var() / target.var())
+
+
+def main() -> None:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run")
+    parser.add_argument("--batches", type=int, default=8)
+    parser.add_argument("--held-out", type=int, default=2)
+    args = parser.parse_args()
+    from trained_run import load_run  # this directory is on sys.path
+
+    run = Path(args.run)
+    cfg, env, loss, _ = load_run(run, 4242)
+    import torch
+    from torchrl.collectors import Collector
+
+    from connav_rl.objectives.cpo import CONNAV_KEYS
+    fpb = cfg.algo.frames_per_batch
+    collector = Collector(env, loss.actor_network, frames_per_batch=fpb, total_frames=fpb * args.batches,
+                          auto_register_policy_transforms=False)
+    batches = [loss.compute_advantages(b).clone() for b in collector]
+    collector.shutdown()
+    fit_pool, held = batches[:-args.held_out], torch.cat(batches[-args.held_out:], 0)
+    critics = {"value": (loss.critic_network, CONNAV_KEYS["value"], CONNAV_KEYS["value_target"]),
+               "cost_value": (loss.cost_critic_network, CONNAV_KEYS["cost_value"],
+                              CONNAV_KEYS["cost_value_target"])}
+    rows = []
+    for name, (critic, vkey, tkey) in critics.items():
+        with torch.no_grad():
+            ev = explained_variance(loss._values(critic, vkey, held), held.get(tkey))
+        rows.append({"critic": name, "recipe": "as trained", "ev_held_out": ev})
+        print(json.dumps(rows[-1]), flush=True)
+        for iters, k in RECIPES:
+            if k > len(fit_pool):
+                continue
+            fitted = copy.deepcopy(critic)
+            data = torch.cat(fit_pool[:k], 0)
+            loss.critic_iters = iters
+            loss._fit_critic(fitted, vkey, data.get(tkey), data)
+            with torch.no_grad():
+                rows.append({
+                    "critic": name, "recipe": f"({iters}, {k})", "iters": iters, "batches": k,
+                    "ev_fit": explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
+                    "ev_held_out": explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
+            print(json.dumps(rows[-1]), flush=True)
+    target = Path(__file__).with_name(f"critics_{run.name}.json")
+    target.write_text(json.dumps({"run": str(run), "batches": args.batches, "held_out": args.held_out,
+                                  "rows": rows}, indent=1) + "\n")
+    print(f"wrote {target}")
+
+
+if __name__ == "__main__":
+    main()

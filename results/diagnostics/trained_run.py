@@ -1,0 +1,40 @@
+"""Load a finished training run (policy and both critics) for the diagnostics of this directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
+    """The config, env, loss module and expert of a run, from its ``checkpoint.pt``.
+
+    Sets one torch thread first (`connav_rl.runlog.set_threads`) and seeds the process with
+    the run's seed plus ``seed_offset``, so that each diagnostic draws its own fresh batches.
+    Options added to `AlgoConfig` after the run was made take their defaults.
+
+    Args:
+        run: the run directory (``config.yaml`` and ``checkpoint.pt``).
+        seed_offset: added to the run's seed.
+        num_envs: parallel maps per batch instead of the run's.
+
+    Returns:
+        ``(cfg, env, loss, expert)`` as `connav_rl.train.build` makes them, with the trained
+        weights loaded into ``loss``; ``expert`` is None for plain CPO.
+    """
+    from connav_rl import runlog
+
+    runlog.set_threads(1)
+    from omegaconf import OmegaConf
+
+    from connav_rl.configs import AlgoConfig
+    from connav_rl.train import build
+
+    run = Path(run)
+    cfg = OmegaConf.load(run / "config.yaml")
+    cfg.algo = OmegaConf.merge(OmegaConf.structured(AlgoConfig), cfg.algo)
+    if num_envs is not None:
+        cfg.num_envs = num_envs
+    runlog.setup_process(1, cfg.seed + seed_offset)
+    env, loss, expert = build(cfg)
+    loss.load_state_dict(runlog.load_checkpoint(run / "checkpoint.pt")["loss"])
+    return cfg, env, loss, expert

@@ -14,9 +14,9 @@ the reward-objective and cost-surrogate gradients of batch ``k``:
 
 * ``s_self = mean_k b_k.H^-1.b_k`` is what CPO sees (signal plus the noise of one batch);
   ``s_cross = mean_{j != k} b_j.H^-1.b_k`` estimates the signal alone (the noise of two
-  independent batches is uncorrelated). ``s_signal_share = s_cross / s_self`` is also the mean
-  H-metric cosine of two batches' cost steps ``H^-1 b``. The same for ``q`` (from g) and
-  ``r = g.H^-1.b`` (``r_self`` pairs g and b of one batch).
+  independent batches is uncorrelated). ``s_signal_share = s_cross / s_self`` is about the
+  H-metric cosine of two batches' cost steps ``H^-1 b`` (exactly so when the batches' s are
+  equal). The same for ``q`` (from g) and ``r = g.H^-1.b`` (``r_self`` pairs g and b of one batch).
 * ``recovery_threshold = c^2 / (2 delta)``: CPO takes its infeasible-recovery step when
   ``s`` is below it; ``c = J_c - d``, the mean over the batches.
 * ``subspace``: ``all`` parameters, or g, b and H restricted to the ``trunk`` (the FC layers

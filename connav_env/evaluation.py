@@ -8,7 +8,9 @@ range, all at once in one `VectorEnv`, and measures the paper's metrics:
   episode (cost 0 throughout), whatever the outcome;
 * travel time: mean episode duration in seconds over the successful episodes;
 
-plus the collision and timeout rates and one row per episode. It needs only numpy, so the
+plus the connected-success rate (episodes that are both: the team reached the zone and
+stayed connected throughout, the task as a whole; the trainer selects its best policy by
+it), the collision and timeout rates and one row per episode. It needs only numpy, so the
 scripted baseline is measured without torch; `connav_rl.evaluate` wraps it for trained
 policies.
 """
@@ -39,8 +41,8 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
         **env_kwargs: further `EnvConfig` fields.
 
     Returns:
-        ``{"success_rate", "connectivity_rate", "travel_time", "collision_rate",
-        "timeout_rate", "n_episodes", "episodes": [per-episode dicts]}``; travel_time is
+        ``{"success_rate", "connectivity_rate", "connected_success_rate", "travel_time",
+        "collision_rate", "timeout_rate", "n_episodes", "episodes": [per-episode dicts]}``; travel_time is
         NaN (JSON null) when no episode succeeds.
     """
     kwargs = dict(n_robots=n_robots, split=split, map_seed=map_seed, n_maps=n_maps, **env_kwargs)
@@ -81,6 +83,7 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
     return {
         "success_rate": float(success.mean()),
         "connectivity_rate": float(connected.mean()),
+        "connected_success_rate": float((success & connected).mean()),
         "travel_time": float(length[success].mean() * dt) if success.any() else float("nan"),
         "collision_rate": float((outcome == "collision").mean()),
         "timeout_rate": float((outcome == "timeout").mean()),

@@ -146,6 +146,27 @@ class EnvSection:
     max_cycles: int = 300
 
 
+VALIDATION_SEED0 = 200_000
+"""First seed of the trainer's validation maps: disjoint from the train (0..) and test
+(100 000..) splits and from the ``random`` pool (1 000 000..) of `connav_env.maps`."""
+
+
+@dataclass
+class ValidationConfig:
+    """Periodic deterministic evaluation of a training run on held-out maps (model selection).
+
+    Attributes:
+        every: validate after the update that reaches each multiple of this many team
+            timesteps, and after the last update; 0 switches validation off.
+        n_maps: validation maps, ``map_seed .. map_seed + n_maps - 1`` (one episode each).
+        map_seed: first seed of the validation maps; the range may not meet the test split.
+    """
+
+    every: int = 50_000
+    n_maps: int = 100
+    map_seed: int = VALIDATION_SEED0
+
+
 @dataclass
 class TrainConfig:
     """CPO / TRPO+BC / CPO+BC training (`python -m connav_rl.train`).
@@ -164,6 +185,7 @@ class TrainConfig:
     threads: int = 2
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     env: EnvSection = field(default_factory=EnvSection)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
 
@@ -176,6 +198,7 @@ def validate_train(cfg) -> None:
     _check_keys(cfg, TrainConfig)
     _check_keys(cfg.algo, AlgoConfig, "algo.")
     _check_keys(cfg.logger, LoggerConfig, "logger.")
+    _check_keys(cfg.validation, ValidationConfig, "validation.")
     if "n_robots" in cfg.env:
         raise ConfigError("env.n_robots is not an option; set n_robots")
     if cfg.algo.name not in ("cpo", "trpo_bc", "cpo_bc", "trpo", "trpo_lag_bc", "custom"):
@@ -215,7 +238,23 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:
         raise ConfigError(f"env.max_cycles must be > 0, got {cfg.env.max_cycles}")
+    _validate_validation(cfg.validation)
     _validate_logger(cfg.logger)
+
+
+def _validate_validation(cfg) -> None:
+    from connav_env.maps import N_SPLIT_MAPS, TEST_SEED0
+
+    if cfg.every < 0:
+        raise ConfigError(f"validation.every must be >= 0 (0: off), got {cfg.every}")
+    if cfg.n_maps < 1:
+        raise ConfigError(f"validation.n_maps must be >= 1, got {cfg.n_maps}")
+    if cfg.map_seed < 0:
+        raise ConfigError(f"validation.map_seed must be >= 0, got {cfg.map_seed}")
+    if cfg.map_seed < TEST_SEED0 + N_SPLIT_MAPS and TEST_SEED0 < cfg.map_seed + cfg.n_maps:
+        raise ConfigError(f"validation.map_seed: the maps {cfg.map_seed}..{cfg.map_seed + cfg.n_maps - 1} "
+                          f"meet the test split ({TEST_SEED0}..{TEST_SEED0 + N_SPLIT_MAPS - 1}); a policy "
+                          f"is never selected on the test maps")
 
 
 def validate_expert(cfg) -> None:

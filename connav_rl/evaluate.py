@@ -4,7 +4,8 @@ One deterministic episode per map (`connav_env.evaluation.evaluate`, all maps at
 one `VectorEnv`) and the paper's metrics (section IV-A): ``success_rate`` (the whole team
 in the zone without a collision), ``connectivity_rate`` (episodes whose communication
 graph stayed connected at every step), ``travel_time`` (mean duration in seconds of the
-successful episodes; null when none succeeds), plus ``collision_rate``,
+successful episodes; null when none succeeds), plus ``connected_success_rate``
+(episodes that did both: success and connected throughout), ``collision_rate``,
 ``timeout_rate`` and ``episodes`` (one row per map: seed, outcome, steps, time,
 connected, min lambda2, return). Options (Hydra overrides, typed by `EvalConfig`):
 
@@ -45,7 +46,8 @@ from omegaconf import DictConfig
 from connav_rl import configs
 from connav_rl.configs import ConfigError
 
-METRICS = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate")
+METRICS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
+           "timeout_rate")
 """The summary metrics, in the order they are printed."""
 
 SPLITS = ("train", "test")
@@ -185,6 +187,7 @@ def summary_line(report: dict) -> str:
     travel = "n/a" if tt is None or (isinstance(tt, float) and math.isnan(tt)) else f"{tt:.2f} s"
     return (f"{report['checkpoint']} ({report['policy']['kind']}), {report['n_robots']} robots, {n} maps "
             f"({where}): success {report['success_rate']:.2f}, connectivity {report['connectivity_rate']:.2f}, "
+            f"both {report['connected_success_rate']:.2f}, "
             f"travel time {travel}, collisions {report['collision_rate']:.2f}, timeouts "
             f"{report['timeout_rate']:.2f} [{report['wall_time_s']:.1f} s]")
 

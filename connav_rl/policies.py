@@ -230,7 +230,7 @@ def load_policy(checkpoint: str | Located, n_robots: int | None = None) -> Loade
     from connav_rl.models import policy_net
 
     trained = load_actor(loc)
-    return LoadedPolicy(_numpy_act(policy_net(trained.actor)), trained.n_robots, trained.env_kwargs,
+    return LoadedPolicy(numpy_act(policy_net(trained.actor)), trained.n_robots, trained.env_kwargs,
                         trained.info)
 
 
@@ -318,7 +318,7 @@ def _expert(n: int) -> LoadedPolicy:
         expert = load_expert(None, EnvConfig(n_robots=n))
     except FileNotFoundError as err:
         raise ConfigError(f"checkpoint=expert: {err}") from err
-    return LoadedPolicy(_numpy_act(expert), n, {},
+    return LoadedPolicy(numpy_act(expert), n, {},
                         _info("expert", "expert", shipped_path(), "expert", None))
 
 
@@ -397,7 +397,7 @@ def _build_actor(state_dict: dict, n: int, run_config: dict, file: Path, info: d
     return TrainedActor(actor, env_cfg, env_kwargs, info)
 
 
-def _numpy_act(module) -> Callable[[np.ndarray], np.ndarray]:
+def numpy_act(module) -> Callable[[np.ndarray], np.ndarray]:
     """``module`` (torch ``[*, D]`` -> ``[*, 2]``) as a numpy function, without autograd."""
     import torch
 

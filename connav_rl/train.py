@@ -12,14 +12,27 @@ episode reward and cost, success / connectivity rates, travel time, KL, CPO case
 loss, timesteps per second; ``train/J_c`` is the batch estimate of the constraint value
 that the CPO step used), ``checkpoint.pt`` and ``policy.pt`` (the final actor's state dict).
 
+Validation (``validation.every``, default every 50k team timesteps and after the last
+update; ``validation.every=0`` switches it off) plays the deterministic policy on
+``validation.n_maps`` held-out maps (seeds from ``validation.map_seed`` = 200 000, which
+meet neither the train nor the test split; a range that meets the test split is refused)
+with `connav_env.evaluation.evaluate`. Each result is a row of ``validation.jsonl`` and is
+logged as ``val/<metric>``; ``policy_best.pt`` is the actor of the validation with the
+highest connected-success rate (episodes that reached the zone *and* stayed connected; the
+earliest wins a tie), the run's model selection. ``python -m connav_rl.evaluate
+checkpoint=<run dir>/policy_best.pt`` evaluates it; ``checkpoint=<run dir>`` stays the last
+actor.
+
 Checkpoints are written atomically every ``checkpoint_every`` updates and at the end:
 actor and both critics, the update and frame counters, the wall time, the torch and numpy
-RNG states, the resolved config and the logger's run id; everything in them loads with
+RNG states, the validation state (best actor and score), the resolved config and the
+logger's run id; everything in them loads with
 ``torch.load(weights_only=True)``. There is no optimiser state to keep: the step is a
 trust-region solve and each critic fit builds a fresh L-BFGS. ``resume=<run dir or
 checkpoint.pt>`` (into a new run directory or the same one) continues from the last
-checkpoint with the same ``n_robots``, ``algo`` and ``env`` options; the metrics rows of
-updates after it are dropped and those updates done again, so none is lost or repeated.
+checkpoint with the same ``n_robots``, ``algo`` and ``env`` options; the metrics and
+validation rows of updates after it are dropped and those updates done again, so none is
+lost or repeated.
 Config errors (a wrong key, type, algo or range) stop the run before any work, in one
 line (`connav_rl.configs.cli`).
 """
@@ -134,6 +147,43 @@ batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean co
 episodes that ended."""
 
 
+VALIDATION_FILE = "validation.jsonl"
+"""The run directory's validation rows (one per validation)."""
+
+BEST_POLICY_FILE = "policy_best.pt"
+"""The run directory's actor of the best validation (a ``policy.pt``-style state dict)."""
+
+SELECT_BY = "connected_success_rate"
+"""The validation metric `policy_best.pt` maximises: success and connectivity in one episode."""
+
+VALIDATION_METRICS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time",
+                      "collision_rate", "timeout_rate")
+"""Metrics of `connav_env.evaluation.evaluate` kept in a validation row."""
+
+
+def validate(actor, n_robots: int, validation: DictConfig, env_kwargs: dict) -> dict:
+    """Deterministic episodes of `actor`'s mean on the validation maps.
+
+    Args:
+        actor: the training actor (``[*, N, D]`` observations -> ``[*, N, 2]``).
+        n_robots: team size N.
+        validation: a `configs.ValidationConfig` (``n_maps``, ``map_seed``).
+        env_kwargs: the run's ``env`` options (episode length and any `EnvConfig` field).
+
+    Returns:
+        The `VALIDATION_METRICS` of `connav_env.evaluation.evaluate` on the maps
+        ``map_seed .. map_seed + n_maps - 1``.
+    """
+    from connav_env.evaluation import evaluate
+    from connav_rl.models import policy_net
+    from connav_rl.policies import numpy_act
+
+    kwargs = {k: v for k, v in env_kwargs.items() if k != "split"}  # map_seed picks the maps
+    result = evaluate(numpy_act(policy_net(actor)), n_robots=n_robots, map_seed=validation.map_seed,
+                      n_maps=validation.n_maps, **kwargs)
+    return {k: result[k] for k in VALIDATION_METRICS}
+
+
 def _json_row(row: dict) -> str:
     """A metrics row as strict JSON (non-finite numbers become null)."""
     return json.dumps({k: v if not isinstance(v, float) or math.isfinite(v) else None
@@ -170,13 +220,15 @@ def _resume_state(cfg: DictConfig, metrics_path: Path) -> dict:
         if key in saved and _with_added_defaults(saved[key], defaults[key]) != now[key]:
             raise configs.ConfigError(f"resume: the checkpoint was trained with {key}={saved[key]}, "
                                       f"this run has {key}={now[key]}; pass the run's options")
-    src = ckpt.parent / "metrics.jsonl"
-    if src.is_file():
-        rows = [r for r in src.read_text().splitlines() if r.strip()]
-        kept = "".join(r + "\n" for r in rows if json.loads(r)["update"] <= state["updates"])
-        tmp = metrics_path.with_name(metrics_path.name + ".tmp")
-        tmp.write_text(kept)
-        os.replace(tmp, metrics_path)
+    for name in ("metrics.jsonl", VALIDATION_FILE):
+        src = ckpt.parent / name
+        if src.is_file():
+            rows = [r for r in src.read_text().splitlines() if r.strip()]
+            kept = "".join(r + "\n" for r in rows if json.loads(r)["update"] <= state["updates"])
+            dst = metrics_path.with_name(name)
+            tmp = dst.with_name(name + ".tmp")
+            tmp.write_text(kept)
+            os.replace(tmp, dst)
     return state
 
 
@@ -197,18 +249,27 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     runlog.setup_process(cfg.threads, cfg.seed)
     ckpt = run_dir / "checkpoint.pt"
     metrics_path = run_dir / "metrics.jsonl"
+    validation_path = run_dir / VALIDATION_FILE
+    env_kwargs = dict(OmegaConf.to_container(cfg.env))
     state = _resume_state(cfg, metrics_path) if cfg.resume else None
     env, loss, expert = build(cfg)
     frames, updates, wall = 0, 0, 0.0
     logger_id = None
+    # validation state: frames of the last validation, best score and its actor's weights
+    val: dict = {"frames": 0, "score": None, "best_frames": None, "best_actor": None}
     if state is not None:
         loss.load_state_dict(state["loss"])
         frames, updates, wall = state["frames"], state["updates"], state["wall_time"]
         logger_id = state.get("logger_id")
         runlog.set_rng_state(state["rng"])
         env.set_seed(cfg.seed + 1_000_003 * updates)  # fresh episodes, reproducibly
-    elif metrics_path.exists():
-        metrics_path.unlink()  # a re-run in the same directory starts a fresh file
+        val.update(state.get("validation") or {})
+        if val["best_actor"] is not None:
+            runlog.save_checkpoint(run_dir / BEST_POLICY_FILE, val["best_actor"])
+    else:
+        for path in (metrics_path, validation_path):
+            if path.exists():
+                path.unlink()  # a re-run in the same directory starts fresh files
     resolved = OmegaConf.to_container(cfg, resolve=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     # every env constant of the task, so a later change of a default cannot silently change it
@@ -220,7 +281,23 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         runlog.save_checkpoint(ckpt, {"loss": loss.state_dict(), "frames": frames,
                                       "updates": updates, "wall_time": wall,
                                       "rng": runlog.rng_state(), "config": resolved,
-                                      "logger_id": runlog.logger_id(logger)})
+                                      "validation": val, "logger_id": runlog.logger_id(logger)})
+
+    def validation_step() -> None:
+        """Validate the current actor; keep it as `BEST_POLICY_FILE` when it beats the best."""
+        t_val = time.perf_counter()
+        metrics = validate(loss.actor_network, cfg.n_robots, cfg.validation, env_kwargs)
+        best = val["score"] is None or metrics[SELECT_BY] > val["score"]
+        if best:
+            actor_state = {k: v.detach().clone() for k, v in loss.actor_network.state_dict().items()}
+            val.update(score=metrics[SELECT_BY], best_frames=frames, best_actor=actor_state)
+            runlog.save_checkpoint(run_dir / BEST_POLICY_FILE, actor_state)
+        val["frames"] = frames
+        row_v = {"update": updates, "frames": frames, **metrics, "best": best,
+                 "best_frames": val["best_frames"], "wall_s": time.perf_counter() - t_val}
+        with validation_path.open("a") as f:
+            f.write(_json_row(row_v) + "\n")
+        runlog.log_metrics(logger, {f"val/{k}": v for k, v in metrics.items()}, frames)
 
     n_batch = cfg.algo.frames_per_batch
     remaining = max(cfg.total_frames - frames, 0)
@@ -250,15 +327,22 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             progress.update(batch.numel(), {k: row[k] for k in
                                             ("train/episode_reward", "train/episode_cost",
                                              "train/success_rate") if k in row})
+            every = cfg.validation.every
+            if every and frames // every > val["frames"] // every:
+                validation_step()
             if updates % cfg.checkpoint_every == 0:
                 checkpoint()
         collector.shutdown()
     progress.close()
+    if cfg.validation.every and val["frames"] != frames:
+        validation_step()  # the last actor is always a candidate
     checkpoint()
     torch.save(loss.actor_network.state_dict(), run_dir / "policy.pt")
     runlog.finish_logger(logger)
+    best = {} if val["score"] is None else {"best_validation": {SELECT_BY: val["score"],
+                                                                "frames": val["best_frames"]}}
     print(json.dumps({"run_dir": str(run_dir), "update": updates, "frames": frames,
-                      **{k: v for k, v in row.items() if not k.startswith("train/") or "rate" in k}}))
+                      **{k: v for k, v in row.items() if not k.startswith("train/") or "rate" in k}, **best}))
     return row
 
 

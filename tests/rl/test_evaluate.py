@@ -31,9 +31,9 @@ from connav_rl import policies
 from connav_rl.configs import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
-KEYS = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate", "episodes",
-        "checkpoint", "policy", "algo", "seed", "n_robots", "n_maps", "split", "map_seed", "max_cycles",
-        "wall_time_s", "command", "env_config")
+KEYS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
+        "timeout_rate", "episodes", "checkpoint", "policy", "algo", "seed", "n_robots", "n_maps", "split",
+        "map_seed", "max_cycles", "wall_time_s", "command", "env_config")
 EPISODE_KEYS = {"map_seed", "outcome", "steps", "time", "connected", "min_lambda2", "return"}
 SHORT = 20
 """Episode cut of the trained-policy cases (steps)."""
@@ -124,6 +124,8 @@ def test_cli_metrics_agree_with_the_env_evaluation_called_directly(cli_reports):
     assert report["success_rate"] == pytest.approx(len(success) / len(rows))
     assert report["connectivity_rate"] == pytest.approx(np.mean([r["connected"] for r in rows]))
     assert report["travel_time"] == pytest.approx(np.mean([r["time"] for r in success]))
+    both = [r["outcome"] == "success" and r["connected"] for r in rows]
+    assert report["connected_success_rate"] == pytest.approx(np.mean(both))
 
 
 def test_a_fresh_map_seed_range_is_played_and_differs_from_the_test_split():

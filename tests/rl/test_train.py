@@ -30,13 +30,14 @@ from tensordict import TensorDict
 
 from connav_env.config import EnvConfig
 from connav_rl import configs, runlog
+from connav_rl import train as train_module
 from connav_rl.expert import ExpertNet, save_expert
 from connav_rl.train import _resume_state, episode_metrics
 
 REPO = Path(__file__).resolve().parents[2]
 FPB = 64
 TINY = ["num_envs=2", f"algo.frames_per_batch={FPB}", "algo.critic_iters=2", "algo.cg_iters=3",
-        "env.max_cycles=20", "threads=1"]
+        "env.max_cycles=20", "threads=1", f"validation.every={2 * FPB}", "validation.n_maps=3"]
 PER_UPDATE = ("train/episode_reward", "train/episode_cost", "train/success_rate",
               "train/connectivity_rate", "train/kl", "train/cpo_case", "train/loss_bc",
               "timesteps_per_s")
@@ -104,6 +105,12 @@ def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> lis
         assert ("train/lagrange_multiplier" in row) == (algo == "trpo_lag_bc")
         # travel time is reported exactly when some episode of the batch succeeded
         assert ("train/travel_time" in row) == (row["train/success_rate"] > 0)
+    validation = [_strict_json(line) for line in (run_dir / "validation.jsonl").read_text().splitlines()]
+    every = cfg.validation.every
+    expected = sorted({f for f in range(every, FPB * updates + 1, every)} | {FPB * updates})
+    assert [v["frames"] for v in validation] == expected  # each multiple of `every`, and the end
+    assert all(0 <= v[k] <= 1 for v in validation for k in ("success_rate", "connected_success_rate"))
+    assert (run_dir / "policy_best.pt").is_file()
     return rows
 
 
@@ -302,6 +309,75 @@ def test_resume_in_place_drops_the_rows_after_the_checkpoint(tmp_path):
     assert _rows(elsewhere.parent) == rows[:2] and _rows(tmp_path) == rows[:2]
 
 
+def test_resume_drops_the_validation_rows_after_the_checkpoint(tmp_path):
+    cfg = _compose("algo=cpo", f"resume={tmp_path}")
+    runlog.save_checkpoint(tmp_path / "checkpoint.pt", {"updates": 2, "frames": 128,
+                                                        "config": OmegaConf.to_container(cfg, resolve=True)})
+    rows = [{"update": u, "frames": FPB * u, "connected_success_rate": 0.1 * u} for u in (1, 2, 3)]
+    (tmp_path / "validation.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    elsewhere = tmp_path / "new"
+    elsewhere.mkdir()
+    for where in (tmp_path, elsewhere):  # in place, then into another directory (copied)
+        _resume_state(cfg, where / "metrics.jsonl")
+        kept = [json.loads(x) for x in (where / "validation.jsonl").read_text().splitlines()]
+        assert kept == rows[:2]
+
+
+def _scripted_validation(scores: list[float], seen: list[dict]):
+    """A stand-in for `train.validate`: returns `scores` in turn, recording the actor it saw."""
+    calls = iter(scores)
+
+    def fake(actor, n_robots, validation, env_kwargs):
+        seen.append({k: v.detach().clone() for k, v in actor.state_dict().items()})
+        return {k: next(calls) if k == train_module.SELECT_BY else 0.0 for k in train_module.VALIDATION_METRICS}
+
+    return fake
+
+
+def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_resume(
+        tmp_path, expert_path, monkeypatch):
+    seen: list[dict] = []
+    monkeypatch.setattr(train_module, "validate", _scripted_validation([0.2, 0.5, 0.5, 0.1, 0.4, 0.6], seen))
+    base = ["algo=trpo_bc", f"expert={expert_path}", *TINY, f"validation.every={FPB}", "logger=none",
+            "progress=false", "checkpoint_every=4"]
+    run_dir = tmp_path / "run"
+    train_module.run(_compose(*base, "total_frames=256"), run_dir)
+    best = torch.load(run_dir / "policy_best.pt", weights_only=True)
+    rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
+    assert [r["best"] for r in rows] == [True, True, False, False]  # a tie keeps the earlier actor
+    assert [r["best_frames"] for r in rows] == [64, 128, 128, 128]
+    assert len(seen) == 4 and seen[1].keys() == best.keys()
+    assert all(torch.equal(best[k], seen[1][k]) for k in best)
+    assert not all(torch.equal(seen[1][k], seen[3][k]) for k in best)  # the actor did change since
+    final = torch.load(run_dir / "policy.pt", weights_only=True)
+    assert all(torch.equal(final[k], seen[3][k]) for k in final)  # the last validation saw the final actor
+    # resumed for 2 more updates: 0.4 does not beat 0.5, 0.6 does
+    (run_dir / "policy_best.pt").unlink()  # the checkpoint restores it
+    train_module.run(_compose(*base, "total_frames=384", f"resume={run_dir}"), run_dir)
+    rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
+    assert [r["best"] for r in rows] == [True, True, False, False, False, True]
+    best = torch.load(run_dir / "policy_best.pt", weights_only=True)
+    assert all(torch.equal(best[k], seen[5][k]) for k in best)
+
+
+def test_validation_rows_match_the_evaluate_command_on_the_same_maps(tmp_path, expert_path):
+    from connav_rl import evaluate as ev
+
+    run_dir = tmp_path / "run"
+    _train(["algo=cpo_bc", f"expert={expert_path}", "total_frames=128", *TINY, "logger=none",
+            f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    row = json.loads((run_dir / "validation.jsonl").read_text().splitlines()[-1])
+    assert row["frames"] == 128
+    report = ev.run(OmegaConf.structured(ev.EvalConfig(checkpoint=str(run_dir / "policy.pt"), out=None,
+                                                       map_seed=configs.VALIDATION_SEED0, n_maps=3)))
+    assert report["max_cycles"] == 20  # the run's episode length
+    for key in train_module.VALIDATION_METRICS:
+        if row[key] is None:  # NaN in strict JSON
+            assert math.isnan(report[key]), key
+        else:
+            assert row[key] == pytest.approx(report[key]), key
+
+
 def test_resume_accepts_a_checkpoint_older_than_a_new_option_at_its_default(tmp_path):
     saved = OmegaConf.to_container(_compose("algo=cpo"), resolve=True)
     del saved["algo"]["cost_gae_lambda"]  # a checkpoint written before the option existed
@@ -406,7 +482,25 @@ BAD = {
     "n_robots=abc": "n_robots",
     "algo.lagrangian_lr=0.01": "algo.lagrangian_lr",  # with algo=cpo_bc (constrained)
     "algo.cost_gae_lambda=1.5": "algo.cost_gae_lambda",
+    "validation.map_seed=100050": "validation.map_seed",  # inside the test split
 }
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("validation.every=-1", r"^validation\.every must be >= 0"),
+    ("validation.n_maps=0", r"^validation\.n_maps must be >= 1"),
+    ("validation.map_seed=-3", r"^validation\.map_seed must be >= 0"),
+    ("validation.map_seed=99990", r"^validation\.map_seed: the maps 99990\.\.100089 meet the test split"),
+    ("validation.map_seed=100099", r"^validation\.map_seed: the maps 100099\.\.100198 meet the test split"),
+])
+def test_bad_validation_options_are_named(override, message):
+    with pytest.raises(configs.ConfigError, match=message):
+        configs.validate_train(_compose(override))
+
+
+def test_validation_ranges_beside_the_test_split_pass():
+    configs.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
+    configs.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))
 
 
 def test_bad_configs_fail_at_start_in_one_line(tmp_path):

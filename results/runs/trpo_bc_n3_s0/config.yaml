@@ -22,11 +22,18 @@ algo:
   cg_iters: 10
   advantage: gae
   gae_lambda: 0.95
+  cost_gae_lambda: null
   fvp_subsample: 5
   fisher: auto
+  cross_fit: false
+  lagrangian_lr: 0.0
 env:
   split: train
   max_cycles: 300
+validation:
+  every: 50000
+  n_maps: 100
+  map_seed: 200000
 logger:
   backend: csv
   project: connav

@@ -38,7 +38,9 @@ ship: install ## copy results/runs/cpo_bc_n{3,4,5}_s0/policy.pt (evaluated by ma
 # (a run directory of python -m connav_rl.train with its policy.pt; see docs/RESULTS.md for the
 # training commands). `make results` trains nothing: it evaluates every finished run on the 100
 # test maps into $(EVAL_DIR)/<run>.json (again only when the run, the env or the evaluator changed),
-# the reference policies into $(EVAL_DIR)/reference/, and regenerates the table in $(RESULTS_MD),
+# the reference policies into $(EVAL_DIR)/reference/, the validation-selected policy_best.pt of every
+# run that has one into $(EVAL_DIR)/best/<run>.json, and regenerates both tables in $(RESULTS_MD),
+# the validation curves (runs of CURVES_N robots),
 # Fig. 5a/b (runs of CURVES_N robots), Fig. 5c and the GIF (seed SHOW_SEED, SHOW_N robots).
 RUNS_DIR ?= results/runs
 EVAL_DIR ?= results/eval
@@ -50,6 +52,9 @@ SHOW_SEED ?= 0
 SHOW_MAP ?= 0
 RUNS := $(patsubst $(RUNS_DIR)/%/policy.pt,%,$(wildcard $(RUNS_DIR)/*/policy.pt))
 RUN_EVALS := $(RUNS:%=$(EVAL_DIR)/%.json)
+BEST_RUNS := $(filter $(RUNS),$(patsubst $(RUNS_DIR)/%/policy_best.pt,%,$(wildcard $(RUNS_DIR)/*/policy_best.pt)))
+BEST_EVALS := $(BEST_RUNS:%=$(EVAL_DIR)/best/%.json)
+VALIDATION_RUNS := $(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl)
 REF_EVALS := $(foreach p,scripted expert,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
 EVAL_DEPS := $(wildcard connav_env/*.py) connav_rl/evaluate.py connav_rl/policies.py connav_rl/models.py
 CURVE_RUNS := $(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/metrics.jsonl)
@@ -59,11 +64,21 @@ SHOW_TRPO_BC := $(RUNS_DIR)/trpo_bc_n$(SHOW_N)_s$(SHOW_SEED)
 $(RUN_EVALS): $(EVAL_DIR)/%.json: $(RUNS_DIR)/%/policy.pt $(EVAL_DEPS) | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(RUNS_DIR)/$* out=$@
 
+$(BEST_EVALS): $(EVAL_DIR)/best/%.json: $(RUNS_DIR)/%/policy_best.pt $(EVAL_DEPS) | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(RUNS_DIR)/$*/policy_best.pt out=$@
+
 $(EVAL_DIR)/reference/%.json: $(EVAL_DEPS) connav_rl/data/expert.pt | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(firstword $(subst _n, ,$*)) n_robots=$(lastword $(subst _n, ,$*)) out=$@
 
-results: install $(RUN_EVALS) $(REF_EVALS) ## evaluate results/runs/*; table, Fig. 5a-c, GIF (docs/RESULTS.md)
+results: install $(RUN_EVALS) $(BEST_EVALS) $(REF_EVALS) ## evaluate results/runs/*; tables, Fig. 5a-c, GIF (docs/RESULTS.md)
 	$(BIN)/python -m connav_rl.plots table $(RUN_EVALS) $(REF_EVALS) --into $(RESULTS_MD)
+ifneq ($(BEST_EVALS),)
+	$(BIN)/python -m connav_rl.plots table $(BEST_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-best \
+	    --caption "Each run's policy_best.pt: its validation with the highest connected-success rate (100 validation maps, seeds 200000-200099)."
+endif
+ifneq ($(VALIDATION_RUNS),)
+	$(BIN)/python -m connav_rl.plots validation $(dir $(VALIDATION_RUNS)) --out $(FIG_DIR)/validation_n$(CURVES_N).png
+endif
 ifneq ($(CURVE_RUNS),)
 	$(BIN)/python -m connav_rl.plots curves $(RUNS_DIR) --n-robots $(CURVES_N) --out-reward $(FIG_DIR)/fig5a_reward.png --out-cost $(FIG_DIR)/fig5b_constraint.png
 else

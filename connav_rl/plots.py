@@ -19,7 +19,12 @@ Subcommands (``python -m connav_rl.plots <subcommand> --help`` for the options):
   each row followed by the paper's Table III numbers, then reference rows
   (``expert``, ``scripted``). Printed, written to ``--out``, or put between the
   ``<!-- results-table:begin -->`` / ``<!-- results-table:end -->`` markers of
-  ``--into`` (e.g. ``docs/RESULTS.md``).
+  ``--into`` (e.g. ``docs/RESULTS.md``; ``--marker NAME`` picks other markers, for a
+  second table such as that of the validation-selected policies).
+* ``validation RUN...``: the runs' validation curves (``validation.jsonl``, written by
+  the trainer): success, connectivity and connected-success rates of the deterministic
+  policy on the held-out validation maps against team timesteps, mean and +- one std
+  band over seeds per algorithm, unsmoothed.
 * ``gif CHECKPOINT``: one episode of a policy on an unseen map as an animated GIF
   (`connav_env.render`).
 
@@ -144,6 +149,59 @@ def read_run(path: str | Path) -> Run:
                    float(algo.get("cost_limit", 0.1)), bool(algo.get("constrained", True)), rows)
     except (KeyError, TypeError, ValueError) as err:
         raise PlotError(f"{path}: unreadable run ({type(err).__name__}: {err})") from err
+
+
+def read_validation(path: str | Path) -> Run:
+    """A run whose rows are its ``validation.jsonl`` (one per validation) instead of its metrics.
+
+    Raises:
+        PlotError: the run is unreadable or has no ``validation.jsonl``.
+    """
+    run = read_run(path)
+    file = run.path / "validation.jsonl"
+    if not file.is_file():
+        raise PlotError(f"{run.path}: no validation.jsonl (a run made before validation, or with "
+                        f"validation.every=0)")
+    rows = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+    return Run(run.path, run.algo, run.n_robots, run.seed, run.cost_limit, run.constrained, rows)
+
+
+VALIDATION_PANELS = (("success_rate", "success rate"), ("connectivity_rate", "connectivity rate"),
+                     ("connected_success_rate", "connected-success rate"))
+"""(validation.jsonl key, panel title) of the validation figure."""
+
+
+def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
+    """The validation figure: one panel per `VALIDATION_PANELS` metric, a band per (algo, N) group.
+
+    Args:
+        runs: runs from `read_validation`.
+        out: PNG path.
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12.0, 3.8), dpi=120, layout="constrained")
+    axes = fig.subplots(1, len(VALIDATION_PANELS), sharey=True)
+    groups = group_runs(runs)
+    several_sizes = len({n for _, n in groups}) > 1
+    for ax, (key, title) in zip(axes, VALIDATION_PANELS):
+        for (algo, n), members in groups.items():
+            x, mean, std = seed_band(members, key)
+            label = algo_label(algo) + (f" (N={n})" if several_sizes else "") + f", {len(members)} seed" + (
+                "s" if len(members) != 1 else "")
+            colour = ALGO_COLOURS.get(algo) if not several_sizes else None
+            (line,) = ax.plot(x, mean, marker=".", label=label, color=colour, lw=1.5)
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+        ax.set_title(title)
+        ax.set_xlabel("timesteps")
+        ax.set_ylim(0.0, 1.0)
+    sizes = ", ".join(map(str, sorted({n for _, n in groups})))
+    axes[0].set_ylabel(f"deterministic, validation maps ({sizes} robots)")
+    axes[0].legend(fontsize=8)
+    return _save(fig, out)
 
 
 def series(rows: Sequence[dict], key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -478,19 +536,32 @@ def _parser() -> argparse.ArgumentParser:
     dest.add_argument("--out", default=None, help="write the table to this file")
     dest.add_argument("--into", default=None,
                       help=f"replace the text between the <!-- {MARKER}:begin/end --> markers of this file")
+    t.add_argument("--marker", default=MARKER, help=f"the markers' name for --into (default {MARKER})")
+    t.add_argument("--caption", default=None, help="a sentence put before the table's note")
+
+    v = sub.add_parser("validation", help="validation curves (validation.jsonl) of runs")
+    v.add_argument("runs", nargs="+", help="run directories, or folders holding them")
+    v.add_argument("--n-robots", type=int, default=None, help="only runs of this team size")
+    v.add_argument("--algos", nargs="+", default=None, help="only these algos (default: all)")
+    v.add_argument("--out", default="validation.png")
     return p
 
 
-def _cmd_curves(args) -> list[Path]:
-    if args.smooth < 1:
-        raise PlotError(f"--smooth must be >= 1, got {args.smooth}")
-    runs = [read_run(d) for d in find_run_dirs(args.runs)]
+def _select_runs(args, read=read_run) -> list[Run]:
+    runs = [read(d) for d in find_run_dirs(args.runs)]
     if args.n_robots is not None:
         runs = [r for r in runs if r.n_robots == args.n_robots]
     if args.algos:
         runs = [r for r in runs if r.algo in args.algos]
     if not runs:
         raise PlotError("no run left after --n-robots / --algos")
+    return runs
+
+
+def _cmd_curves(args) -> list[Path]:
+    if args.smooth < 1:
+        raise PlotError(f"--smooth must be >= 1, got {args.smooth}")
+    runs = _select_runs(args)
     a = plot_curves(runs, args.reward_key, args.out_reward, "average episode reward", args.smooth)
     b = plot_curves(runs, args.cost_key, args.out_cost, "constraint value $J_c$", args.smooth,
                     thresholds=cost_thresholds(runs))
@@ -558,13 +629,22 @@ def _cmd_gif(args) -> Path:
     return Path(args.out)
 
 
+def _cmd_validation(args) -> Path:
+    out = plot_validation(_select_runs(args, read_validation), args.out)
+    print(f"wrote {out}")
+    return out
+
+
 def _cmd_table(args) -> str:
     block = table_block(read_evals(args.evals), args.sizes)
+    if args.caption:
+        table, note = block.rstrip("\n").rsplit("\n", 1)
+        block = f"{table}\n{args.caption.strip()} {note}\n"
     if args.into:
         path = Path(args.into)
         if not path.is_file():
             raise PlotError(f"--into: no such file {path}")
-        path.write_text(replace_between_markers(path.read_text(), block))
+        path.write_text(replace_between_markers(path.read_text(), block, args.marker))
         print(f"updated the table in {path}")
     elif args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -575,7 +655,8 @@ def _cmd_table(args) -> str:
     return block
 
 
-COMMANDS = {"curves": _cmd_curves, "lambda2": _cmd_lambda2, "gif": _cmd_gif, "table": _cmd_table}
+COMMANDS = {"curves": _cmd_curves, "lambda2": _cmd_lambda2, "gif": _cmd_gif, "table": _cmd_table,
+            "validation": _cmd_validation}
 
 
 def main(argv: Sequence[str] | None = None):

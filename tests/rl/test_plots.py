@@ -180,6 +180,40 @@ def test_table_goes_between_the_markers_of_a_file(tmp_path):
     assert "markers" in _error(["table", *map(str, files), "--into", str(doc)])
 
 
+def test_table_with_another_marker_and_a_caption_leaves_the_first_table_alone(tmp_path):
+    files = [_eval(tmp_path, "cpo", 3, 0, 0.1, 0.9, 12.0)]
+    doc = tmp_path / "RESULTS.md"
+    doc.write_text("<!-- results-table:begin -->\nfirst\n<!-- results-table:end -->\n"
+                   "<!-- best:begin -->\nold\n<!-- best:end -->\n")
+    plots.main(["table", *map(str, files), "--into", str(doc), "--marker", "best", "--caption", "Selected."])
+    text = doc.read_text()
+    assert text.startswith("<!-- results-table:begin -->\nfirst\n<!-- results-table:end -->\n<!-- best:begin -->\n|")
+    assert "\nSelected. Mean ± std (population, over seeds) of 1 evaluations" in text and "old" not in text
+
+
+def _validation_rows(path: Path, rows: list[tuple[int, float, float, float]]) -> None:
+    (path / "validation.jsonl").write_text("".join(
+        json.dumps({"update": f // 512, "frames": f, "success_rate": s, "connectivity_rate": c,
+                    "connected_success_rate": b}) + "\n" for f, s, c, b in rows))
+
+
+def test_validation_runs_read_their_rows_and_band_over_seeds(tmp_path):
+    a = _run(tmp_path / "runs", "cpo_bc", 3, 0, [1.0] * 4, [0.0] * 4)
+    b = _run(tmp_path / "runs", "cpo_bc", 3, 1, [1.0] * 4, [0.0] * 4)
+    _validation_rows(a, [(1024, 0.2, 0.8, 0.1), (2048, 0.6, 0.4, 0.3)])
+    _validation_rows(b, [(1024, 0.4, 0.6, 0.3), (2048, 0.8, 0.6, 0.5)])
+    runs = [plots.read_validation(d) for d in (a, b)]
+    x, mean, std = plots.seed_band(runs, "connected_success_rate")
+    np.testing.assert_array_equal(x, [1024, 2048])
+    np.testing.assert_allclose(mean, [0.2, 0.4])
+    np.testing.assert_allclose(std, [0.1, 0.1])
+    out = tmp_path / "val.png"
+    plots.main(["validation", str(tmp_path / "runs"), "--n-robots", "3", "--out", str(out)])
+    assert out.read_bytes()[:8] == PNG and out.stat().st_size > 5000
+    c = _run(tmp_path / "old", "cpo", 3, 0, [1.0], [0.0])  # no validation.jsonl
+    assert "no validation.jsonl" in _error(["validation", str(c)])
+
+
 def test_table_refuses_duplicates_and_mixed_maps(tmp_path):
     a = _eval(tmp_path, "cpo", 3, 0, 0.1, 0.9, 12.0)
     (tmp_path / "copy").mkdir()

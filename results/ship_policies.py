@@ -2,12 +2,15 @@
 
 Usage (from the repository root, after ``make results`` evaluated the runs)::
 
-    python results/ship_policies.py [--seed 0] [--n-robots 3 4 5]
+    python results/ship_policies.py [--seed 0] [--n-robots 3 4 5] [--policy best|final]
 
-For each team size N it copies ``results/runs/cpo_bc_n{N}_s{seed}/policy.pt`` and writes
+For each team size N it copies the run's ``policy_best.pt`` (``--policy best``, the
+default: the actor of its best validation, see `connav_rl.train`) or its last actor
+``policy.pt`` (``--policy final``) from ``results/runs/cpo_bc_n{N}_s{seed}/`` and writes
 ``policy_n{N}.json`` beside it: the run's resolved config and env constants (what
-`connav_rl.policies` loads it with), the command that trained it, its training length and
-its evaluation on the test maps (``results/eval/cpo_bc_n{N}_s{seed}.json``).
+`connav_rl.policies` loads it with), the command that trained it, its training length, the
+validation row it was selected by (``best``) and its evaluation on the test maps
+(``results/eval/best/cpo_bc_n{N}_s{seed}.json`` or ``results/eval/cpo_bc_n{N}_s{seed}.json``).
 """
 
 from __future__ import annotations
@@ -23,11 +26,12 @@ ROOT = Path(__file__).resolve().parent.parent
 SUMMARY = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate")
 
 
-def ship(n: int, seed: int) -> Path:
+def ship(n: int, seed: int, policy: str = "best") -> Path:
     """Copy one run's policy into ``connav_rl/data`` with its provenance; returns the .pt path."""
     run = ROOT / "results" / "runs" / f"cpo_bc_n{n}_s{seed}"
-    evaluation = ROOT / "results" / "eval" / f"cpo_bc_n{n}_s{seed}.json"
-    for needed in (run / "policy.pt", run / "config.yaml", run / "env_config.json", evaluation):
+    weights = run / ("policy_best.pt" if policy == "best" else "policy.pt")
+    evaluation = ROOT / "results" / "eval" / ("best" if policy == "best" else "") / f"cpo_bc_n{n}_s{seed}.json"
+    for needed in (weights, run / "policy.pt", run / "config.yaml", run / "env_config.json", evaluation):
         if not needed.is_file():
             raise SystemExit(f"error: {needed} is missing (train the run, then make results)")
     config = yaml.safe_load((run / "config.yaml").read_text())
@@ -39,14 +43,17 @@ def ship(n: int, seed: int) -> Path:
                     f"total_frames={config['total_frames']} logger=csv threads=1 progress=false "
                     f"checkpoint_every=10 hydra.run.dir=results/runs/cpo_bc_n{n}_s{seed}"),
         "frames": rows[-1]["frames"], "updates": rows[-1]["update"],
-        "wall_time_s": rows[-1]["wall_time"],
+        "wall_time_s": rows[-1]["wall_time"], "policy": weights.name,
         "test_evaluation": {k: report[k] for k in SUMMARY}
         | {"split": report.get("split"), "map_seed": report.get("map_seed"), "n_maps": report.get("n_maps")},
         "config": config,
         "env_config": json.loads((run / "env_config.json").read_text()),
     }
+    if policy == "best":
+        validation = [json.loads(line) for line in (run / "validation.jsonl").read_text().splitlines() if line]
+        meta["selected_by"] = next(r for r in reversed(validation) if r["best"])  # the validation it won
     target = ROOT / "connav_rl" / "data" / f"policy_n{n}.pt"
-    shutil.copyfile(run / "policy.pt", target)
+    shutil.copyfile(weights, target)
     target.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
     return target
 
@@ -56,9 +63,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-robots", type=int, nargs="+", default=[3, 4, 5])
+    parser.add_argument("--policy", choices=("best", "final"), default="best",
+                        help="policy_best.pt (validation-selected, default) or policy.pt (last actor)")
     args = parser.parse_args()
     for n in args.n_robots:
-        print(f"shipped {ship(n, args.seed).relative_to(ROOT)}")
+        print(f"shipped {ship(n, args.seed, args.policy).relative_to(ROOT)}")
 
 
 if __name__ == "__main__":

@@ -274,3 +274,14 @@ def test_the_demo_plays_a_trained_policy_like_the_evaluation(tmp_path, capsys):
     with pytest.raises(SystemExit):
         demo.main(["--policy", str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.gif")])
     assert "--policy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("n", policies.shipped_team_sizes())
+def test_each_shipped_policy_reproduces_the_test_evaluation_in_its_provenance(n, one_torch_thread):
+    meta = json.loads(policies.shipped_policy_path(n).with_suffix(".json").read_text())
+    recorded = meta["test_evaluation"]
+    report = ev.run(_cfg(checkpoint="shipped", n_robots=n, n_maps=recorded["n_maps"]))
+    assert report["map_seed"] == recorded["map_seed"] and report["algo"] == meta["algo"] == "cpo_bc"
+    # deterministic, but float32 round-off may differ between CPUs: allow one episode of 100 to flip
+    for key in ("success_rate", "connectivity_rate", "collision_rate", "timeout_rate"):
+        assert abs(report[key] - recorded[key]) <= 1 / recorded["n_maps"] + 1e-12, key

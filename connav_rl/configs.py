@@ -115,6 +115,10 @@ class AlgoConfig:
         lagrangian_lr: experimental, 0 = off (not the paper's method): with
             ``constrained: false``, a Lagrangian cost penalty with this dual-ascent rate per
             unit of ``J_c - d`` (`CPOLoss`'s ``lagrangian_lr``; algo ``trpo_lag_bc``).
+        collision_cost_to_go: experimental, off (not the paper's method): a collision that
+            ends an episode costs the discounted rest of the horizon ``env.max_cycles``, as
+            if the team stayed disconnected (`connav_rl.objectives.cpo.collision_cost_to_go`);
+            needs the cost (CPO or ``lagrangian_lr > 0``).
     """
 
     name: str = "cpo_bc"
@@ -136,6 +140,7 @@ class AlgoConfig:
     fisher: str = "auto"
     cross_fit: bool = False
     lagrangian_lr: float = 0.0
+    collision_cost_to_go: bool = False
 
 
 @dataclass
@@ -234,6 +239,9 @@ def validate_train(cfg) -> None:
     if algo.lagrangian_lr > 0 and algo.constrained:
         raise ConfigError("algo.lagrangian_lr > 0 needs algo.constrained=false (the penalty replaces "
                           "the CPO constraint; algo=trpo_lag_bc)")
+    if algo.collision_cost_to_go and not (algo.constrained or algo.lagrangian_lr > 0):
+        raise ConfigError("algo.collision_cost_to_go needs the cost in the update (algo.constrained=true "
+                          "or algo.lagrangian_lr > 0)")
     if cfg.env.split not in ("train", "test", "random"):
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:

@@ -112,7 +112,8 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         cost_gae_lambda=algo.cost_gae_lambda, fvp_subsample=algo.fvp_subsample,
         fisher=algo.fisher,
         critic_lr=algo.critic_lr, critic_iters=algo.critic_iters, cross_fit=algo.cross_fit,
-        lagrangian_lr=algo.lagrangian_lr,
+        lagrangian_lr=algo.lagrangian_lr, collision_cost_to_go=algo.collision_cost_to_go,
+        horizon=env_cfg.max_cycles,
     )
     loss.set_keys(**CONNAV_KEYS)
     expert = None

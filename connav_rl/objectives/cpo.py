@@ -51,6 +51,13 @@ Equations (paper = Li, Jie, Kong and Cheng, ``reference/paper.tex``):
   by the critic's output normalisation (`connav_rl.models.ValueNet.renormalize`); V_c the
   same with the cost and gamma_c.
 
+Experimental, off by default (not the paper's): ``collision_cost_to_go=True`` charges a
+team whose episode a collision ends the discounted cost of the steps it had left to the
+horizon H, as if it stayed disconnected to the end (`collision_cost_to_go`). The paper's
+J_c has a loophole there: a collision ends the episode and with it all further cost, so a
+strongly weighted cost can teach the team to crash (``results/tuning``, runs y1/y2). The
+charge enters both J_c and the cost advantages.
+
 Batch layout: a TensorDict with batch dims ``[*B, T]``, time last (what TorchRL collectors
 produce), with the usual ``"next"`` sub-tensordict. Per-robot entries may carry extra
 dims after the batch dims (``("agents", "reward")`` ``[*B, T, N, 1]``); team entries
@@ -238,6 +245,28 @@ class _Batch:
     stats: _EpisodeStats | None = None
 
 
+def collision_cost_to_go(collision: torch.Tensor, steps: torch.Tensor, horizon: int,
+                         gamma_c: float) -> torch.Tensor:
+    """The cost charged at the step where a collision ends an episode: the rest of the horizon.
+
+    ``K = sum_{k=1}^{L} gamma_c^k = gamma_c (1 - gamma_c^L) / (1 - gamma_c)`` with
+    ``L = max(H - steps, 0)`` the steps left after the collision step, so that the
+    episode's discounted cost is that of a team disconnected from then to the horizon.
+
+    Args:
+        collision: ``[*]`` bool, the step ended its episode by a collision.
+        steps: ``[*]`` steps taken in the episode, the collision step included.
+        horizon: episode length limit H (``max_cycles``).
+        gamma_c: cost discount, in (0, 1).
+
+    Returns:
+        ``[*]`` float charges, 0 where there is no collision.
+    """
+    left = (horizon - steps.to(torch.float64)).clamp(min=0.0)
+    charge = gamma_c * (1.0 - gamma_c ** left) / (1.0 - gamma_c)
+    return torch.where(collision.bool(), charge, torch.zeros_like(charge)).to(torch.get_default_dtype())
+
+
 def lagrangian_step(multiplier: float, episode_cost: float, cost_limit: float, lr: float) -> float:
     """Dual ascent on the Lagrange multiplier of ``J_c <= d``: ``max(0, kappa + lr (J_c - d))``."""
     return max(0.0, multiplier + lr * (episode_cost - cost_limit))
@@ -362,7 +391,10 @@ class CPOLoss(LossModule):
             cost: team cost, read under ``"next"``.
             done: team done flag, read under ``"next"``.
             terminated: team terminated flag, read under ``"next"``.
-            episode_step: optional step index inside the episode, at the root.
+            episode_step: optional step index inside the episode, at the root (and, with
+                ``collision_cost_to_go``, the steps taken, read under ``"next"``).
+            collision: team flag of a collision, read under ``"next"`` (only with
+                ``collision_cost_to_go``).
         """
 
         advantage: NestedKey = "advantage"
@@ -379,6 +411,7 @@ class CPOLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         episode_step: NestedKey = "step_count"
+        collision: NestedKey = "collision"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -417,6 +450,8 @@ class CPOLoss(LossModule):
         critic_line_search: str | None = "strong_wolfe",
         cross_fit: bool = False,
         lagrangian_lr: float = 0.0,
+        collision_cost_to_go: bool = False,
+        horizon: int | None = None,
     ) -> None:
         if constrained and cost_critic_network is None:
             raise ValueError("constrained=True needs a cost_critic_network")
@@ -436,6 +471,9 @@ class CPOLoss(LossModule):
         if lagrangian_lr > 0 and (constrained or cost_critic_network is None):
             raise ValueError("lagrangian_lr > 0 needs constrained=False (the penalty replaces the CPO "
                              "constraint) and a cost_critic_network")
+        if collision_cost_to_go and (horizon is None or int(horizon) < 1 or cost_critic_network is None):
+            raise ValueError(f"collision_cost_to_go needs the episode horizon >= 1 and a cost_critic_network, "
+                             f"got horizon={horizon!r}")
         if advantage not in ("td0", "gae"):
             raise ValueError(f"advantage must be 'td0' or 'gae', got {advantage!r}")
         if fisher not in FISHER_KINDS:
@@ -465,6 +503,8 @@ class CPOLoss(LossModule):
         self.fvp_subsample = int(fvp_subsample)
         self.cross_fit = bool(cross_fit)
         self.lagrangian_lr = float(lagrangian_lr)
+        self.collision_cost_to_go = bool(collision_cost_to_go)
+        self.horizon = None if horizon is None else int(horizon)
         if self.lagrangian_lr > 0:  # only then, so that other checkpoints keep their keys
             self.register_buffer("lagrange_multiplier", torch.zeros(()))
         self.fisher = fisher
@@ -508,7 +548,10 @@ class CPOLoss(LossModule):
                 keys.append(("next", *((key,) if isinstance(key, str) else key)))
         tk = self.tensor_keys
         keys += [tk.action, tk.sample_log_prob]
-        for key in (tk.reward, tk.done, tk.terminated) + ((tk.cost,) if self._has_cost else ()):
+        signals = (tk.reward, tk.done, tk.terminated) + ((tk.cost,) if self._has_cost else ())
+        if self.collision_cost_to_go:
+            signals += (tk.collision, tk.episode_step)
+        for key in signals:
             keys.append(("next", *((key,) if isinstance(key, str) else key)))
         if self.lambda_e > 0:
             keys.append(tk.expert_action)
@@ -555,6 +598,16 @@ class CPOLoss(LossModule):
         out = critic(td.select(*critic.in_keys, strict=True).copy())
         return out.get(key)
 
+    def team_cost(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The cost signal ``("next", cost)`` ``[*B, T, 1]``, plus `collision_cost_to_go` when enabled."""
+        tk = self.tensor_keys
+        nxt = tensordict.get("next")
+        cost = nxt.get(tk.cost).to(torch.get_default_dtype())
+        if not self.collision_cost_to_go:
+            return cost
+        collision = nxt.get(tk.collision) & nxt.get(tk.done)
+        return cost + collision_cost_to_go(collision, nxt.get(tk.episode_step), self.horizon, self.gamma_c)
+
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write A, A_c (Algorithm 1 line 12) and the Eq. (11) targets into ``tensordict``.
 
@@ -581,7 +634,7 @@ class CPOLoss(LossModule):
                  tk.advantage, tk.value_target)]
         if self._has_cost:
             cost_lambda = self.gae_lambda if self.cost_gae_lambda is None else self.cost_gae_lambda
-            jobs.append((self.cost_critic_network, tk.cost_value, nxt.get(tk.cost),
+            jobs.append((self.cost_critic_network, tk.cost_value, self.team_cost(tensordict),
                          self.gamma_c, cost_lambda, tk.cost_advantage, tk.cost_value_target))
         with torch.no_grad():
             for critic, vkey, signal, gamma, lmbda, akey, tkey in jobs:
@@ -624,7 +677,7 @@ class CPOLoss(LossModule):
         tk = self.tensor_keys
         nxt = tensordict.get("next")
         done = nxt.get(tk.done)
-        cost = nxt.get(tk.cost).to(torch.get_default_dtype())
+        cost = self.team_cost(tensordict)
         lead = tensordict.batch_size
         done = done.reshape(*lead, -1).any(-1)  # team flag [*B, T]
         cost = cost.reshape(*lead, -1).mean(-1)  # team cost (identical across robots)

@@ -498,6 +498,18 @@ def test_bad_validation_options_are_named(override, message):
         configs.validate_train(_compose(override))
 
 
+def test_collision_cost_to_go_needs_the_cost_and_runs_on_the_real_env(tmp_path, expert_path):
+    with pytest.raises(configs.ConfigError, match=r"^algo\.collision_cost_to_go needs the cost"):
+        configs.validate_train(_compose("algo=trpo_bc", "algo.collision_cost_to_go=true"))
+    cfg = _compose("algo=trpo_lag_bc", "algo.collision_cost_to_go=true", f"expert={expert_path}", *TINY,
+                   "validation.every=0", "logger=none", "progress=false", "total_frames=128")
+    _, loss, _ = train_module.build(cfg)
+    assert loss.collision_cost_to_go and loss.horizon == 20  # env.max_cycles of TINY
+    row = train_module.run(cfg, tmp_path / "run")
+    assert row["frames"] == 128 and math.isfinite(row["train/J_c"])
+    assert not (tmp_path / "run" / "validation.jsonl").exists()  # validation.every=0: off
+
+
 def test_validation_ranges_beside_the_test_split_pass():
     configs.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
     configs.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))

@@ -54,7 +54,7 @@ RUNS := $(patsubst $(RUNS_DIR)/%/policy.pt,%,$(wildcard $(RUNS_DIR)/*/policy.pt)
 RUN_EVALS := $(RUNS:%=$(EVAL_DIR)/%.json)
 BEST_RUNS := $(filter $(RUNS),$(patsubst $(RUNS_DIR)/%/policy_best.pt,%,$(wildcard $(RUNS_DIR)/*/policy_best.pt)))
 BEST_EVALS := $(BEST_RUNS:%=$(EVAL_DIR)/best/%.json)
-VALIDATION_RUNS := $(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl)
+VALIDATION_RUNS := $(filter $(RUNS:%=$(RUNS_DIR)/%/validation.jsonl),$(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl))
 REF_EVALS := $(foreach p,scripted expert,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
 EVAL_DEPS := $(wildcard connav_env/*.py) connav_rl/evaluate.py connav_rl/policies.py connav_rl/models.py
 CURVE_RUNS := $(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/metrics.jsonl)

@@ -241,7 +241,7 @@ def seed_band(runs: Sequence[Run], key: str, window: int = 1) -> tuple[np.ndarra
     for run in runs:
         x, y = series(run.rows, key)
         if x.size == 0:
-            raise PlotError(f"{run.path}: no {key} in metrics.jsonl")
+            raise PlotError(f"{run.path}: no {key} in its rows")
         curves.append((x, smooth(y, window)))
     lo, hi = max(c[0][0] for c in curves), min(c[0][-1] for c in curves)
     if lo > hi:
@@ -630,6 +630,12 @@ def _cmd_gif(args) -> Path:
 
 
 def _cmd_validation(args) -> Path:
+    dirs = find_run_dirs(args.runs)
+    missing = [d for d in dirs if not (d / "validation.jsonl").is_file()]
+    if missing and len(missing) < len(dirs):  # e.g. runs made before validation existed
+        print(f"skipped {len(missing)} runs without validation.jsonl: {', '.join(map(str, missing))}",
+              file=sys.stderr)
+        args.runs = [d for d in dirs if d not in missing]
     out = plot_validation(_select_runs(args, read_validation), args.out)
     print(f"wrote {out}")
     return out

@@ -23,6 +23,8 @@ earliest wins a tie), the run's model selection. ``python -m connav_rl.evaluate
 checkpoint=<run dir>/policy_best.pt`` evaluates it; ``checkpoint=<run dir>`` stays the last
 actor.
 
+``wall_time`` and ``timesteps_per_s`` include the validations (about 1 s each for 100 maps).
+
 Checkpoints are written atomically every ``checkpoint_every`` updates and at the end:
 actor and both critics, the update and frame counters, the wall time, the torch and numpy
 RNG states, the validation state (best actor and score), the resolved config and the
@@ -199,13 +201,14 @@ def _with_added_defaults(saved, default):
 
 
 def _resume_state(cfg: DictConfig, metrics_path: Path) -> dict:
-    """Load the checkpoint named by ``cfg.resume`` and keep the metrics rows it covers.
+    """Load the checkpoint named by ``cfg.resume`` and keep the metrics and validation rows it covers.
 
     The rows of updates after the checkpoint (written before a kill) are dropped: those
     updates are done again. The rows are copied when resuming into a new directory.
 
     Raises:
-        ConfigError: no checkpoint there, or it was made with other `RESUME_MUST_MATCH` options.
+        ConfigError: no checkpoint there, or it was made with other `RESUME_MUST_MATCH`
+            options or other validation maps.
     """
     from connav_rl import runlog
 
@@ -221,15 +224,23 @@ def _resume_state(cfg: DictConfig, metrics_path: Path) -> dict:
         if key in saved and _with_added_defaults(saved[key], defaults[key]) != now[key]:
             raise configs.ConfigError(f"resume: the checkpoint was trained with {key}={saved[key]}, "
                                       f"this run has {key}={now[key]}; pass the run's options")
+    if "validation" in saved:  # its best score is only comparable on the same maps (any `every`)
+        maps_then = {k: v for k, v in saved["validation"].items() if k != "every"}
+        maps_now = {k: v for k, v in now["validation"].items() if k != "every"}
+        if maps_then != maps_now:
+            raise configs.ConfigError(f"resume: the checkpoint was trained with validation={maps_then}, "
+                                      f"this run has validation={maps_now}; its best validation was on "
+                                      f"other maps")
     for name in ("metrics.jsonl", VALIDATION_FILE):
-        src = ckpt.parent / name
+        src, dst = ckpt.parent / name, metrics_path.with_name(name)
         if src.is_file():
             rows = [r for r in src.read_text().splitlines() if r.strip()]
             kept = "".join(r + "\n" for r in rows if json.loads(r)["update"] <= state["updates"])
-            dst = metrics_path.with_name(name)
             tmp = dst.with_name(name + ".tmp")
             tmp.write_text(kept)
             os.replace(tmp, dst)
+        elif dst.is_file():
+            dst.unlink()  # rows of some other run
     return state
 
 
@@ -267,6 +278,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         val.update(state.get("validation") or {})
         if val["best_actor"] is not None:
             runlog.save_checkpoint(run_dir / BEST_POLICY_FILE, val["best_actor"])
+        elif (run_dir / BEST_POLICY_FILE).exists():
+            (run_dir / BEST_POLICY_FILE).unlink()  # written after the checkpoint, or by another run
     else:
         for path in (metrics_path, validation_path):
             if path.exists():

@@ -23,7 +23,8 @@ from pathlib import Path
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
-SUMMARY = ("success_rate", "connectivity_rate", "travel_time", "collision_rate", "timeout_rate")
+SUMMARY = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
+           "timeout_rate")
 
 
 def ship(n: int, seed: int, policy: str = "best") -> Path:
@@ -31,7 +32,10 @@ def ship(n: int, seed: int, policy: str = "best") -> Path:
     run = ROOT / "results" / "runs" / f"cpo_bc_n{n}_s{seed}"
     weights = run / ("policy_best.pt" if policy == "best" else "policy.pt")
     evaluation = ROOT / "results" / "eval" / ("best" if policy == "best" else "") / f"cpo_bc_n{n}_s{seed}.json"
-    for needed in (weights, run / "policy.pt", run / "config.yaml", run / "env_config.json", evaluation):
+    files = [weights, run / "policy.pt", run / "config.yaml", run / "env_config.json", evaluation]
+    if policy == "best":
+        files.append(run / "validation.jsonl")
+    for needed in files:
         if not needed.is_file():
             raise SystemExit(f"error: {needed} is missing (train the run, then make results)")
     config = yaml.safe_load((run / "config.yaml").read_text())

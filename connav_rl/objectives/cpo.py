@@ -471,9 +471,10 @@ class CPOLoss(LossModule):
         if lagrangian_lr > 0 and (constrained or cost_critic_network is None):
             raise ValueError("lagrangian_lr > 0 needs constrained=False (the penalty replaces the CPO "
                              "constraint) and a cost_critic_network")
-        if collision_cost_to_go and (horizon is None or int(horizon) < 1 or cost_critic_network is None):
-            raise ValueError(f"collision_cost_to_go needs the episode horizon >= 1 and a cost_critic_network, "
-                             f"got horizon={horizon!r}")
+        if collision_cost_to_go and (horizon is None or int(horizon) < 1 or cost_critic_network is None
+                                     or not gamma_c < 1):
+            raise ValueError(f"collision_cost_to_go needs the episode horizon >= 1, gamma_c < 1 and a "
+                             f"cost_critic_network, got horizon={horizon!r}, gamma_c={gamma_c!r}")
         if advantage not in ("td0", "gae"):
             raise ValueError(f"advantage must be 'td0' or 'gae', got {advantage!r}")
         if fisher not in FISHER_KINDS:

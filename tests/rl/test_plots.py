@@ -212,6 +212,8 @@ def test_validation_runs_read_their_rows_and_band_over_seeds(tmp_path):
     assert out.read_bytes()[:8] == PNG and out.stat().st_size > 5000
     c = _run(tmp_path / "old", "cpo", 3, 0, [1.0], [0.0])  # no validation.jsonl
     assert "no validation.jsonl" in _error(["validation", str(c)])
+    _run(tmp_path / "runs", "cpo", 3, 0, [1.0], [0.0])  # beside runs that have one: skipped
+    plots.main(["validation", str(tmp_path / "runs"), "--out", str(out)])
 
 
 def test_table_refuses_duplicates_and_mixed_maps(tmp_path):

@@ -317,10 +317,19 @@ def test_resume_drops_the_validation_rows_after_the_checkpoint(tmp_path):
     (tmp_path / "validation.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     elsewhere = tmp_path / "new"
     elsewhere.mkdir()
-    for where in (tmp_path, elsewhere):  # in place, then into another directory (copied)
+    (elsewhere / "validation.jsonl").write_text("stale\n")  # replaced by the checkpoint's rows
+    for where in (elsewhere, tmp_path):  # into another directory (copied), then in place
         _resume_state(cfg, where / "metrics.jsonl")
         kept = [json.loads(x) for x in (where / "validation.jsonl").read_text().splitlines()]
         assert kept == rows[:2]
+    # a source without validation rows leaves none behind in the destination
+    (tmp_path / "validation.jsonl").unlink()
+    _resume_state(cfg, elsewhere / "metrics.jsonl")
+    assert not (elsewhere / "validation.jsonl").exists()
+    # the validation maps must match: a best score is only comparable on the same maps
+    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with validation="):
+        _resume_state(_compose("algo=cpo", "validation.n_maps=50", f"resume={tmp_path}"), tmp_path / "m.jsonl")
+    _resume_state(_compose("algo=cpo", "validation.every=10000", f"resume={tmp_path}"), tmp_path / "m.jsonl")
 
 
 def _scripted_validation(scores: list[float], seen: list[dict]):
@@ -337,7 +346,7 @@ def _scripted_validation(scores: list[float], seen: list[dict]):
 def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_resume(
         tmp_path, expert_path, monkeypatch):
     seen: list[dict] = []
-    monkeypatch.setattr(train_module, "validate", _scripted_validation([0.2, 0.5, 0.5, 0.1, 0.4, 0.6], seen))
+    monkeypatch.setattr(train_module, "validate", _scripted_validation([0.2, 0.5, 0.5, 0.1, 0.4, 0.3], seen))
     base = ["algo=trpo_bc", f"expert={expert_path}", *TINY, f"validation.every={FPB}", "logger=none",
             "progress=false", "checkpoint_every=4"]
     run_dir = tmp_path / "run"
@@ -351,13 +360,13 @@ def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_r
     assert not all(torch.equal(seen[1][k], seen[3][k]) for k in best)  # the actor did change since
     final = torch.load(run_dir / "policy.pt", weights_only=True)
     assert all(torch.equal(final[k], seen[3][k]) for k in final)  # the last validation saw the final actor
-    # resumed for 2 more updates: 0.4 does not beat 0.5, 0.6 does
+    # resumed for 2 more updates: neither 0.4 nor 0.3 beats 0.5, so the restored file stays
     (run_dir / "policy_best.pt").unlink()  # the checkpoint restores it
     train_module.run(_compose(*base, "total_frames=384", f"resume={run_dir}"), run_dir)
     rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
-    assert [r["best"] for r in rows] == [True, True, False, False, False, True]
+    assert [r["best"] for r in rows] == [True, True, False, False, False, False]
     best = torch.load(run_dir / "policy_best.pt", weights_only=True)
-    assert all(torch.equal(best[k], seen[5][k]) for k in best)
+    assert all(torch.equal(best[k], seen[1][k]) for k in best)
 
 
 def test_validation_rows_match_the_evaluate_command_on_the_same_maps(tmp_path, expert_path):

@@ -12,7 +12,8 @@ deterministically with its mean ``a_mean(o)`` (the environment shrinks it to v_m
   its ``config``) or a ``policy.pt`` (the actor's state dict; options from a
   ``config.yaml`` beside it, when there is one);
 * ``shipped``: the packaged policy of the team size, ``connav_rl/data/policy_n{N}.pt``
-  (a run's ``policy_best.pt`` or ``policy.pt``, as its provenance says), with its provenance in ``policy_n{N}.json`` beside it
+  (a run's ``policy_best.pt`` or ``policy.pt``), with its provenance in ``policy_n{N}.json``
+  beside it
   (``algo``, ``seed``, ``command``, and ``config``: the run's resolved config, whose
   ``n_robots`` and ``env`` section are used like a run directory's);
 * ``expert``: the shipped single-robot expert pi_E (`connav_rl.expert.load_expert`)

@@ -119,6 +119,9 @@ class AlgoConfig:
             ends an episode costs the discounted rest of the horizon ``env.max_cycles``, as
             if the team stayed disconnected (`connav_rl.objectives.cpo.collision_cost_to_go`);
             needs the cost (CPO or ``lagrangian_lr > 0``).
+        cost_margin: experimental, 0 = off (not the paper's method): the update's cost is
+            the dense upper bound `connav_rl.costs.stretch_cost` with this margin in metres
+            (0 < m <= env comm_range) instead of the env's 0/1 cost.
     """
 
     name: str = "cpo_bc"
@@ -141,6 +144,7 @@ class AlgoConfig:
     cross_fit: bool = False
     lagrangian_lr: float = 0.0
     collision_cost_to_go: bool = False
+    cost_margin: float = 0.0
 
 
 @dataclass
@@ -242,6 +246,8 @@ def validate_train(cfg) -> None:
     if algo.collision_cost_to_go and not (algo.constrained or algo.lagrangian_lr > 0):
         raise ConfigError("algo.collision_cost_to_go needs the cost in the update (algo.constrained=true "
                           "or algo.lagrangian_lr > 0)")
+    if not algo.cost_margin >= 0:
+        raise ConfigError(f"algo.cost_margin must be >= 0 (0: the paper's cost), got {algo.cost_margin}")
     if cfg.env.split not in ("train", "test", "random"):
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:

@@ -55,6 +55,7 @@ from omegaconf import DictConfig, OmegaConf
 from connav_rl import configs
 
 if TYPE_CHECKING:
+    import torch
     from tensordict import TensorDict
 
     from connav_rl.envs import ConnavEnv
@@ -118,6 +119,9 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         horizon=env_cfg.max_cycles,
     )
     loss.set_keys(**CONNAV_KEYS)
+    if not algo.cost_margin <= env_cfg.comm_range:
+        raise configs.ConfigError(f"algo.cost_margin must be <= the comm range R_c = {env_cfg.comm_range} m, "
+                                  f"got {algo.cost_margin}")
     expert = None
     if algo.lambda_e > 0:
         try:
@@ -148,6 +152,27 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
 """`CPOLoss.update` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
 batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean cost of the
 episodes that ended."""
+
+
+def dense_cost(batch: TensorDict, env_cfg, margin: float) -> torch.Tensor:
+    """The update's cost with ``algo.cost_margin > 0``: `connav_rl.costs.team_stretch_cost` after each step.
+
+    Args:
+        batch: ``[B, T]`` collector batch (raw ``("next", "agents", "observation")``, the
+            final observation at an episode's end).
+        env_cfg: the env's `EnvConfig` (R_c, N, beams).
+        margin: m in metres.
+
+    Returns:
+        ``[B, T, 1]`` costs, in the dtype of the env's ``("next", "cost")``.
+    """
+    from connav_env.config import obs_layout
+    from connav_rl.costs import team_stretch_cost
+
+    layout = obs_layout(env_cfg.n_robots, env_cfg.n_beams)
+    obs = batch.get(("next", "agents", "observation"))
+    cost = team_stretch_cost(obs, layout["teammates"], env_cfg.comm_range, margin)
+    return cost.to(batch.get(("next", "cost")).dtype)
 
 
 VALIDATION_FILE = "validation.jsonl"
@@ -325,6 +350,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         for batch in collector:
             if expert is not None:
                 batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
+            if cfg.algo.cost_margin > 0:
+                batch.set(("next", "cost"), dense_cost(batch, env.cfg, cfg.algo.cost_margin))
             out = loss.update(batch)
             frames += batch.numel()
             updates += 1

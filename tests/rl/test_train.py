@@ -519,6 +519,34 @@ def test_collision_cost_to_go_needs_the_cost_and_runs_on_the_real_env(tmp_path, 
     assert not (tmp_path / "run" / "validation.jsonl").exists()  # validation.every=0: off
 
 
+def test_cost_margin_replaces_the_update_cost_by_the_dense_bound_on_the_real_env(tmp_path, expert_path,
+                                                                                  monkeypatch):
+    with pytest.raises(configs.ConfigError, match=r"^algo\.cost_margin must be >= 0"):
+        configs.validate_train(_compose("algo.cost_margin=-0.1"))
+    with pytest.raises(configs.ConfigError, match=r"^algo\.cost_margin must be <= the comm range R_c = 1\.2"):
+        train_module.build(_compose("algo=cpo", "algo.cost_margin=1.5", *TINY))
+    seen = []
+    from connav_rl.objectives.cpo import CPOLoss
+
+    real_update = CPOLoss.update
+
+    def spy(self, batch, *args, **kwargs):
+        seen.append((batch.get(("next", "cost")).clone(), batch.get(("next", "agents", "observation")).clone()))
+        return real_update(self, batch, *args, **kwargs)
+
+    monkeypatch.setattr(CPOLoss, "update", spy)
+    cfg = _compose("algo=cpo_bc", "algo.cost_margin=0.3", f"expert={expert_path}", *TINY,
+                   "validation.every=0", "logger=none", "progress=false", "total_frames=128")
+    train_module.run(cfg, tmp_path / "run")
+    assert len(seen) == 2
+    from connav_rl.costs import team_stretch_cost
+
+    for cost, obs in seen:  # the update saw the dense cost of each step's (final) observation
+        torch.testing.assert_close(cost, team_stretch_cost(obs, slice(90 + 4, 90 + 4 + 6), 1.2, 0.3))
+    costs = torch.cat([c.flatten() for c, _ in seen])
+    assert ((costs > 0) & (costs < 1)).any()  # not the env's 0/1 cost
+
+
 def test_validation_ranges_beside_the_test_split_pass():
     configs.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
     configs.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))

@@ -15,7 +15,8 @@ Subcommands (``python -m connav_rl.plots <subcommand> --help`` for the options):
   exactly when lambda2 > 0 (`connav_env.graph`).
 * ``table EVAL...``: the results table from evaluation JSONs of
   ``python -m connav_rl.evaluate`` (one per run): a row per algorithm, a column group
-  per team size (success rate, connectivity rate, travel time), mean +- std over seeds,
+  per team size (success rate, connectivity rate, travel time, and the rate of episodes
+  that did both, which the paper does not report), mean +- std over seeds,
   each row followed by the paper's Table III numbers, then reference rows
   (``expert``, ``scripted``). Printed, written to ``--out``, or put between the
   ``<!-- results-table:begin -->`` / ``<!-- results-table:end -->`` markers of
@@ -57,8 +58,12 @@ REFERENCE_ALGOS = ("expert", "scripted")
 ALGO_COLOURS = {"cpo": "tab:blue", "trpo_bc": "tab:orange", "cpo_bc": "tab:green"}
 
 TABLE_METRICS = (("success_rate", "success"), ("connectivity_rate", "connectivity"),
-                 ("travel_time", "travel time (s)"))
-"""(JSON key, column title) of the table's metrics, in the paper's order."""
+                 ("travel_time", "travel time (s)"), ("connected_success_rate", "success & connected"))
+"""(JSON key, column title) of the table's metrics: the paper's three in its order, then the
+rate of episodes that did both (not in the paper: its cells are blank there)."""
+
+PAPER_METRICS = 3
+"""The first `TABLE_METRICS` are the paper's; an evaluation JSON must have them."""
 
 PAPER_TABLE3 = {
     "cpo": {3: (0.05, 0.97, 16.68), 4: (0.02, 0.98, 14.732), 5: (0.03, 0.97, 10.307)},
@@ -370,7 +375,7 @@ def read_evals(paths: Iterable[str | Path]) -> list[dict]:
         try:
             doc = json.loads(path.read_text())
             algo, n = doc["algo"], int(doc["n_robots"])
-            _ = [doc[k] for k, _ in TABLE_METRICS]
+            _ = [doc[k] for k, _ in TABLE_METRICS[:PAPER_METRICS]]
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise PlotError(f"{path}: not an evaluation JSON of python -m connav_rl.evaluate "
                             f"({type(err).__name__}: {err})") from err
@@ -410,7 +415,7 @@ def aggregate(evals: Sequence[dict]) -> dict[tuple[str, int], dict[str, Cell]]:
     for key in sorted(groups, key=_algo_key):
         cells = {}
         for metric, _ in TABLE_METRICS:
-            vals = np.array([e[metric] for e in groups[key] if e[metric] is not None
+            vals = np.array([e[metric] for e in groups[key] if e.get(metric) is not None
                              and math.isfinite(e[metric])], dtype=np.float64)
             cells[metric] = (Cell(float(vals.mean()), float(vals.std()), int(vals.size)) if vals.size
                              else Cell(math.nan, math.nan, 0))
@@ -454,7 +459,7 @@ def format_table(agg: dict[tuple[str, int], dict[str, Cell]], sizes: Sequence[in
 
 
 def _paper_cell(values: tuple | None, i: int) -> str:
-    return "–" if values is None else f"{values[i]:.2f}"
+    return "–" if values is None or i >= len(values) else f"{values[i]:.2f}"
 
 
 def _row(cells: Sequence[str]) -> str:

@@ -33,11 +33,14 @@ def _run(root: Path, algo: str, n: int, seed: int, reward, cost, frames_per_batc
 
 
 def _eval(root: Path, algo: str, n: int, seed, success: float, connectivity: float, travel,
-          n_maps: int = 100, map_seed: int = 100_000) -> Path:
+          n_maps: int = 100, map_seed: int = 100_000, both: float | None = None) -> Path:
     path = root / f"{algo}_n{n}_s{seed}.json"
-    path.write_text(json.dumps({"algo": algo, "n_robots": n, "seed": seed, "success_rate": success,
-                                "connectivity_rate": connectivity, "travel_time": travel, "split": "test",
-                                "map_seed": map_seed, "n_maps": n_maps, "max_cycles": 300}))
+    doc = {"algo": algo, "n_robots": n, "seed": seed, "success_rate": success,
+           "connectivity_rate": connectivity, "travel_time": travel, "split": "test",
+           "map_seed": map_seed, "n_maps": n_maps, "max_cycles": 300}
+    if both is not None:  # evaluations written before connected_success_rate existed lack it
+        doc["connected_success_rate"] = both
+    path.write_text(json.dumps(doc))
     return path
 
 
@@ -137,9 +140,9 @@ def test_gif_command_renders_one_episode(tmp_path):
 
 def test_table_mean_and_std_against_a_hand_computation(tmp_path):
     files = [
-        _eval(tmp_path, "cpo_bc", 4, 0, 0.8, 0.70, 9.0),
-        _eval(tmp_path, "cpo_bc", 4, 1, 0.9, 0.80, 11.0),
-        _eval(tmp_path, "cpo_bc", 4, 2, 1.0, 0.75, None),  # no success: left out of the travel time
+        _eval(tmp_path, "cpo_bc", 4, 0, 0.8, 0.70, 9.0, both=0.6),
+        _eval(tmp_path, "cpo_bc", 4, 1, 0.9, 0.80, 11.0, both=0.7),
+        _eval(tmp_path, "cpo_bc", 4, 2, 1.0, 0.75, None, both=0.8),  # no success: left out of the travel time
         _eval(tmp_path, "trpo_bc", 3, 0, 0.5, 0.25, 7.5),
         _eval(tmp_path, "scripted", 4, None, 0.96, 0.87, 8.4),
     ]
@@ -154,15 +157,16 @@ def test_table_mean_and_std_against_a_hand_computation(tmp_path):
     lines = table.splitlines()
     assert lines[0].startswith("| approach | source | N=3 success | N=3 connectivity | N=3 travel time (s) |")
     row = next(ln for ln in lines if ln.startswith("| CPO+BC | ours |"))
-    assert "| 0.90 ± 0.08 | 0.75 ± 0.04 | 10.00 ± 1.00 |" in row and row.endswith("| 0/3/0 |")
-    paper = next(ln for ln in lines if ln.startswith("| CPO+BC | paper |"))
-    assert "| 0.87 | 0.73 | 7.28 | 0.88 | 0.77 | 8.70 | 0.82 | 0.71 | 9.16 |" in paper
+    assert "| 0.90 ± 0.08 | 0.75 ± 0.04 | 10.00 ± 1.00 | 0.70 ± 0.08 |" in row and row.endswith("| 0/3/0 |")
+    assert lines[0].endswith("N=5 success & connected | seeds (N=3/N=4/N=5) |")
+    paper = next(ln for ln in lines if ln.startswith("| CPO+BC | paper |"))  # the paper has no "both"
+    assert "| 0.87 | 0.73 | 7.28 | – | 0.88 | 0.77 | 8.70 | – | 0.82 | 0.71 | 9.16 | – |" in paper
     trpo = next(ln for ln in lines if ln.startswith("| TRPO+BC | ours |"))
-    assert "| 0.50 | 0.25 | 7.50 | – |" in trpo  # one seed: the mean alone
+    assert "| 0.50 | 0.25 | 7.50 | – | – |" in trpo  # one seed: the mean alone; an older JSON: no "both"
     ordered = [ln.split("|")[1].strip() for ln in lines[2:]]
     assert ordered.index("CPO") < ordered.index("TRPO+BC") < ordered.index("CPO+BC") < ordered.index(
         "scripted go-to-goal")
-    assert "| scripted go-to-goal | reference | – | – | – | 0.96 | 0.87 | 8.40 |" in table
+    assert "| scripted go-to-goal | reference | – | – | – | – | 0.96 | 0.87 | 8.40 | – |" in table
 
 
 def test_table_goes_between_the_markers_of_a_file(tmp_path):

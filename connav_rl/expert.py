@@ -116,6 +116,30 @@ class Expert(nn.Module):
         return self.net.act(obs)
 
 
+class ScriptedTeacher(nn.Module):
+    """Experimental BC teacher (not the paper's): the go-to-goal controller, team-aware.
+
+    `connav_env.controllers.go_to_goal` sees each robot's whole observation, teammates
+    included (its weak cohesion term keeps the team together), unlike pi_E, which is blind
+    to them. ``python -m connav_rl.train expert=scripted`` clones it instead of pi_E.
+
+    Args:
+        cfg: the environment's constants (team size N, beams, radii, v_max).
+    """
+
+    def __init__(self, cfg: EnvConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+
+    @torch.no_grad()
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[*, N, D]`` raw team observations -> ``[*, N, 2]`` velocities (norm <= v_max)."""
+        from connav_env.controllers import go_to_goal
+
+        action = go_to_goal(obs.detach().cpu().numpy(), self.cfg)
+        return torch.as_tensor(action, dtype=obs.dtype)
+
+
 def make_expert_actor(cfg: EnvConfig, net: ExpertNet | None = None) -> ProbabilisticActor:
     """pi_E as a TorchRL actor for SAC: reads `OBS_KEY`, writes `ACTION_KEY` ``[*, N, 2]``."""
     net = net or ExpertNet(cfg)

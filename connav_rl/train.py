@@ -123,7 +123,11 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         raise configs.ConfigError(f"algo.cost_margin must be <= the comm range R_c = {env_cfg.comm_range} m, "
                                   f"got {algo.cost_margin}")
     expert = None
-    if algo.lambda_e > 0:
+    if algo.lambda_e > 0 and cfg.expert == "scripted":  # experimental, not the paper's pi_E
+        from connav_rl.expert import ScriptedTeacher
+
+        expert = ScriptedTeacher(env_cfg)
+    elif algo.lambda_e > 0:
         try:
             expert = load_expert(None if cfg.expert == "shipped" else cfg.expert, env_cfg)
         except FileNotFoundError as err:

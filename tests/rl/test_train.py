@@ -547,6 +547,31 @@ def test_cost_margin_replaces_the_update_cost_by_the_dense_bound_on_the_real_env
     assert ((costs > 0) & (costs < 1)).any()  # not the env's 0/1 cost
 
 
+def test_scripted_teacher_labels_the_batch_with_the_go_to_goal_controller(tmp_path, monkeypatch):
+    from connav_env.controllers import go_to_goal
+    from connav_rl.expert import ScriptedTeacher
+    from connav_rl.objectives.cpo import CPOLoss
+
+    cfg = _compose("algo=trpo_bc", "expert=scripted", *TINY, "validation.every=0", "logger=none",
+                   "progress=false", "total_frames=64")
+    env, _, teacher = train_module.build(cfg)
+    assert isinstance(teacher, ScriptedTeacher)
+    seen = []
+    real_update = CPOLoss.update
+
+    def spy(self, batch, *args, **kwargs):
+        seen.append(batch.clone())
+        return real_update(self, batch, *args, **kwargs)
+
+    monkeypatch.setattr(CPOLoss, "update", spy)
+    train_module.run(cfg, tmp_path / "run")
+    (batch,) = seen
+    obs = batch.get(("agents", "observation")).numpy()
+    expected = go_to_goal(obs, env.cfg)  # the controller on the team's raw observations
+    np.testing.assert_allclose(batch.get(("agents", "expert_action")).numpy(), expected, rtol=1e-6, atol=1e-6)
+    assert np.abs(expected).max() > 0
+
+
 def test_validation_ranges_beside_the_test_split_pass():
     configs.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
     configs.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))

@@ -54,6 +54,11 @@ RUNS := $(patsubst $(RUNS_DIR)/%/policy.pt,%,$(wildcard $(RUNS_DIR)/*/policy.pt)
 RUN_EVALS := $(RUNS:%=$(EVAL_DIR)/%.json)
 BEST_RUNS := $(filter $(RUNS),$(patsubst $(RUNS_DIR)/%/policy_best.pt,%,$(wildcard $(RUNS_DIR)/*/policy_best.pt)))
 BEST_EVALS := $(BEST_RUNS:%=$(EVAL_DIR)/best/%.json)
+# the experimental runs that clone the scripted controller (expert=scripted, results/sweep_jobs_scripted.txt)
+SCRIPTED_DIR ?= results/runs_scripted
+SCRIPTED_RUNS := $(patsubst $(SCRIPTED_DIR)/%/policy.pt,%,$(wildcard $(SCRIPTED_DIR)/*/policy.pt))
+SCRIPTED_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/%.json)
+SCRIPTED_BEST_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/best/%.json)
 VALIDATION_RUNS := $(filter $(RUNS:%=$(RUNS_DIR)/%/validation.jsonl),$(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl))
 REF_EVALS := $(foreach p,scripted expert,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
 EVAL_DEPS := $(wildcard connav_env/*.py) connav_rl/evaluate.py connav_rl/policies.py connav_rl/models.py
@@ -67,14 +72,27 @@ $(RUN_EVALS): $(EVAL_DIR)/%.json: $(RUNS_DIR)/%/policy.pt $(EVAL_DEPS) | $(BIN)/
 $(BEST_EVALS): $(EVAL_DIR)/best/%.json: $(RUNS_DIR)/%/policy_best.pt $(EVAL_DEPS) | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(RUNS_DIR)/$*/policy_best.pt out=$@
 
+$(SCRIPTED_EVALS): $(EVAL_DIR)/scripted_teacher/%.json: $(SCRIPTED_DIR)/%/policy.pt $(EVAL_DEPS) | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(SCRIPTED_DIR)/$* out=$@
+
+$(SCRIPTED_BEST_EVALS): $(EVAL_DIR)/scripted_teacher/best/%.json: $(SCRIPTED_DIR)/%/policy_best.pt $(EVAL_DEPS) | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(SCRIPTED_DIR)/$*/policy_best.pt out=$@
+
 $(EVAL_DIR)/reference/%.json: $(EVAL_DEPS) connav_rl/data/expert.pt | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(firstword $(subst _n, ,$*)) n_robots=$(lastword $(subst _n, ,$*)) out=$@
 
-results: install $(RUN_EVALS) $(BEST_EVALS) $(REF_EVALS) ## evaluate results/runs/*; tables, Fig. 5a-c, GIF (docs/RESULTS.md)
+results: install $(RUN_EVALS) $(BEST_EVALS) $(SCRIPTED_EVALS) $(SCRIPTED_BEST_EVALS) $(REF_EVALS) ## evaluate results/runs/*; tables, Fig. 5a-c, GIF (docs/RESULTS.md)
 	$(BIN)/python -m connav_rl.plots table $(RUN_EVALS) $(REF_EVALS) --into $(RESULTS_MD)
 ifneq ($(BEST_EVALS),)
 	$(BIN)/python -m connav_rl.plots table $(BEST_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-best \
 	    --caption "Each run's policy_best.pt: its validation with the highest connected-success rate (100 validation maps, seeds 200000-200099)."
+endif
+ifneq ($(SCRIPTED_EVALS),)
+	$(BIN)/python -m connav_rl.plots table $(SCRIPTED_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-scripted \
+	    --caption "Experimental, not the paper's method: BC towards the scripted go-to-goal controller (expert=scripted); each run's last policy.pt."
+	$(BIN)/python -m connav_rl.plots table $(SCRIPTED_BEST_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-scripted-best \
+	    --caption "Experimental, not the paper's method: BC towards the scripted go-to-goal controller (expert=scripted); each run's policy_best.pt."
+	$(BIN)/python -m connav_rl.plots validation $(SCRIPTED_RUNS:%=$(SCRIPTED_DIR)/%) --n-robots $(CURVES_N) --out $(FIG_DIR)/validation_scripted_n$(CURVES_N).png
 endif
 ifneq ($(VALIDATION_RUNS),)
 	$(BIN)/python -m connav_rl.plots validation $(dir $(VALIDATION_RUNS)) --out $(FIG_DIR)/validation_n$(CURVES_N).png

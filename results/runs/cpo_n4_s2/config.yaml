@@ -1,0 +1,37 @@
+n_robots: 4
+seed: 2
+total_frames: 400000
+num_envs: 16
+expert: shipped
+checkpoint_every: 10
+resume: null
+progress: 'False'
+threads: 1
+algo:
+  name: cpo
+  constrained: true
+  lambda_e: 0.0
+  frames_per_batch: 2048
+  max_kl: 0.01
+  cost_limit: 0.1
+  gamma: 0.99
+  gamma_c: 0.999
+  critic_lr: 0.1
+  critic_iters: 20
+  damping: 0.1
+  cg_iters: 10
+  advantage: gae
+  gae_lambda: 0.95
+  cost_gae_lambda: null
+  fvp_subsample: 5
+  fisher: auto
+  cross_fit: false
+  lagrangian_lr: 0.0
+env:
+  split: train
+  max_cycles: 300
+logger:
+  backend: csv
+  project: connav
+  mode: offline
+  log_every: 1

@@ -187,6 +187,7 @@ def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
         The path written.
     """
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
 
     fig = Figure(figsize=(12.0, 3.8), dpi=120, layout="constrained")
     axes = fig.subplots(1, len(VALIDATION_PANELS), sharey=True)
@@ -202,6 +203,7 @@ def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
         ax.set_title(title)
         ax.set_xlabel("timesteps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_ylim(0.0, 1.0)
     sizes = ", ".join(map(str, sorted({n for _, n in groups})))
     axes[0].set_ylabel(f"deterministic, validation maps ({sizes} robots)")

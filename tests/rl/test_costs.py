@@ -10,6 +10,7 @@ import torch
 
 from connav_env.graph import connected as graph_connected
 from connav_rl.costs import bottleneck_distance, stretch_cost, team_stretch_cost
+from tests.env.test_maps import connected as bfs_connected
 
 
 def _bottleneck_brute_force(points: np.ndarray) -> float:
@@ -19,15 +20,7 @@ def _bottleneck_brute_force(points: np.ndarray) -> float:
         return 0.0
     dist = np.linalg.norm(points[:, None] - points[None], axis=-1)
     for r in sorted(dist[i, j] for i, j in itertools.combinations(range(n), 2)):
-        adj = dist <= r
-        seen, todo = {0}, [0]
-        while todo:
-            i = todo.pop()
-            for j in np.flatnonzero(adj[i]):
-                if j not in seen:
-                    seen.add(int(j))
-                    todo.append(int(j))
-        if len(seen) == n:
+        if bfs_connected(points, r):  # the maps tests' breadth-first search
             return float(r)
     raise AssertionError("unreachable")
 

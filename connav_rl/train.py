@@ -23,7 +23,8 @@ earliest wins a tie), the run's model selection. ``python -m connav_rl.evaluate
 checkpoint=<run dir>/policy_best.pt`` evaluates it; ``checkpoint=<run dir>`` stays the last
 actor.
 
-``wall_time`` and ``timesteps_per_s`` include the validations (about 1 s each for 100 maps).
+``wall_time`` and ``timesteps_per_s`` include the validations (0.7-3.9 s each for 100 maps, median
+1.4 s, over the session-4 runs; ``wall_s`` in ``validation.jsonl``).
 
 Checkpoints are written atomically every ``checkpoint_every`` updates and at the end:
 actor and both critics, the update and frame counters, the wall time, the torch and numpy

@@ -279,8 +279,8 @@ def test_a_team_no_map_can_hold_is_refused_at_once_with_the_areas():
 
 
 def test_slow_generation_warns_then_prints_progress(monkeypatch, capsys):
-    monkeypatch.setattr(M, "SLOW_GENERATION_S", 0.0)
-    monkeypatch.setattr(M, "PROGRESS_EVERY_S", 0.0)
+    monkeypatch.setattr(M.sources, "SLOW_GENERATION_S", 0.0)
+    monkeypatch.setattr(M.sources, "PROGRESS_EVERY_S", 0.0)
     with pytest.warns(UserWarning, match=r"generating 3 maps \(seeds 777000..777002\) for n_robots=2: "
                                          r"1 done in \d+ s, about \d+ s left"):
         M._generate_flat(M._map_key(EnvConfig(n_robots=2)), 777_000, 3)
@@ -384,7 +384,7 @@ def test_random_pool_is_cached_on_disk(tmp_path, monkeypatch):
     # A second process would load it: clear the in-memory caches, forbid generation.
     M._pool_flat.cache_clear()
     M._cached_mapset.cache_clear()
-    monkeypatch.setattr(M, "generate_map", lambda *a: pytest.fail("pool was rebuilt"))
+    monkeypatch.setattr(M.sources, "generate_map", lambda *a: pytest.fail("pool was rebuilt"))
     again = MapSource(cfg, "random", n_maps=12, cache=tmp_path)
     assert np.array_equal(again.mapset.segments, built.segments)
     assert all(a.equals(b) for a, b in zip(again.maps, src.maps))

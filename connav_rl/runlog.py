@@ -15,7 +15,7 @@ written to a temporary file, flushed to disk and renamed, so a run killed mid-wr
 the previous checkpoint intact. They are read back with ``torch.load(weights_only=True)``
 (`load_checkpoint`), and a file that is not one is a `CheckpointError` naming it.
 
-torch is imported inside the functions that use it: reading rows (`connav_rl.plots`)
+torch is imported inside the functions that use it: reading rows (`connav_rl.reporting`)
 does not need it.
 """
 

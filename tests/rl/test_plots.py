@@ -1,7 +1,7 @@
 """``python -m connav_rl.plots``: curves from synthetic runs, lambda2 and GIF of an episode, the results table.
 
-The smoothing, the seed band and the table's mean +- std are checked against numbers
-worked out by hand; the figures are checked to be real PNG / GIF files.
+The validation band is checked against numbers worked out by hand; the figures are checked
+to be real PNG / GIF files.
 """
 
 from __future__ import annotations
@@ -13,68 +13,16 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from connav_rl import plots
+from connav_rl import plots, reporting
+from tests.rl.test_reporting import _eval, _run
 
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def _run(root: Path, algo: str, n: int, seed: int, reward, cost, frames_per_batch: int = 512,
-         constrained: bool = True, cost_limit: float = 0.1) -> Path:
-    path = root / f"{algo}_n{n}_s{seed}"
-    path.mkdir(parents=True)
-    cfg = {"n_robots": n, "seed": seed, "algo": {"name": algo, "constrained": constrained,
-                                                   "cost_limit": cost_limit}}
-    (path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
-    rows = [{"update": i + 1, "frames": (i + 1) * frames_per_batch, "train/episode_reward": r,
-             "train/J_c": c, "train/episode_cost": c}
-            for i, (r, c) in enumerate(zip(reward, cost))]
-    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return path
-
-
-def _eval(root: Path, algo: str, n: int, seed, success: float, connectivity: float, travel,
-          n_maps: int = 100, map_seed: int = 100_000, both: float | None = None) -> Path:
-    path = root / f"{algo}_n{n}_s{seed}.json"
-    doc = {"algo": algo, "n_robots": n, "seed": seed, "success_rate": success,
-           "connectivity_rate": connectivity, "travel_time": travel, "split": "test",
-           "map_seed": map_seed, "n_maps": n_maps, "max_cycles": 300}
-    if both is not None:  # evaluations written before connected_success_rate existed lack it
-        doc["connected_success_rate"] = both
-    path.write_text(json.dumps(doc))
-    return path
-
 
 def _error(argv) -> str:
     with pytest.raises(SystemExit) as exc:
         plots.main(argv)
     assert isinstance(exc.value.code, str) and "\n" not in exc.value.code, exc.value.code
     return exc.value.code
-
-
-def test_smooth_is_a_trailing_moving_average():
-    np.testing.assert_allclose(plots.smooth(np.array([1.0, 2.0, 3.0, 4.0]), 2), [1.0, 1.5, 2.5, 3.5])
-    np.testing.assert_allclose(plots.smooth(np.array([3.0, 0.0, 6.0]), 5), [3.0, 1.5, 3.0])
-    np.testing.assert_allclose(plots.smooth(np.array([1.0, 5.0]), 1), [1.0, 5.0])
-
-
-def test_seed_band_is_the_mean_and_population_std_over_runs_on_the_shared_frames(tmp_path):
-    a = plots.read_run(_run(tmp_path, "cpo_bc", 3, 0, [0.0, 2.0, 4.0, 6.0], [1, 1, 1, 1]))
-    b = plots.read_run(_run(tmp_path, "cpo_bc", 3, 1, [2.0, 2.0, 2.0], [1, 1, 1]))  # a shorter run
-    x, mean, std = plots.seed_band([a, b], "train/episode_reward", window=1)
-    np.testing.assert_array_equal(x, [512, 1024, 1536])
-    np.testing.assert_allclose(mean, [1.0, 2.0, 3.0])
-    np.testing.assert_allclose(std, [1.0, 0.0, 1.0])
-    x, mean, _ = plots.seed_band([a, b], "train/episode_reward", window=2)
-    np.testing.assert_allclose(mean, [(0 + 2) / 2, (1 + 2) / 2, (3 + 2) / 2])
-
-
-def test_rows_without_the_metric_are_skipped(tmp_path):
-    run = plots.read_run(_run(tmp_path, "cpo", 3, 0, [1.0, 2.0], [0.5, 0.5]))
-    run.rows[0].pop("train/episode_reward")
-    run.rows.append({"update": 3, "frames": 1536, "train/episode_reward": None})
-    x, y = plots.series(run.rows, "train/episode_reward")
-    np.testing.assert_array_equal(x, [1024])
-    np.testing.assert_array_equal(y, [2.0])
 
 
 def test_curves_command_writes_both_pngs_from_run_folders(tmp_path):
@@ -89,9 +37,9 @@ def test_curves_command_writes_both_pngs_from_run_folders(tmp_path):
                 "--out-reward", str(a), "--out-cost", str(b)])
     for f in (a, b):
         assert f.read_bytes()[:8] == PNG and f.stat().st_size > 5000
-    runs = [plots.read_run(d) for d in plots.find_run_dirs([tmp_path / "runs"])]
+    runs = [reporting.read_run(d) for d in reporting.find_run_dirs([tmp_path / "runs"])]
     assert len(runs) == 10
-    assert plots.cost_thresholds([r for r in runs if r.n_robots == 3]) == [0.1]  # the constrained runs' d
+    assert reporting.cost_thresholds([r for r in runs if r.n_robots == 3]) == [0.1]  # the constrained runs' d
 
 
 def test_constraint_figure_keeps_per_step_runs_apart_from_per_episode_ones(tmp_path, capsys):
@@ -100,7 +48,7 @@ def test_constraint_figure_keeps_per_step_runs_apart_from_per_episode_ones(tmp_p
     cfg.algo.cost_units = "step"
     (step / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     old = _run(tmp_path / "runs", "cpo_bc", 3, 1, [1.0, 2.0], [40.0, 30.0])  # no cost_units: per episode
-    assert [plots.cost_units(plots.read_run(p)) for p in (step, old)] == ["step", "episode"]
+    assert [reporting.cost_units(reporting.read_run(p)) for p in (step, old)] == ["step", "episode"]
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     plots.main(["curves", str(tmp_path / "runs"), "--out-reward", str(a), "--out-cost", str(b)])
     out = capsys.readouterr().out
@@ -151,39 +99,6 @@ def test_gif_command_renders_one_episode(tmp_path):
         assert im.size == (128, 128) and im.n_frames == episode["steps"] + 1
 
 
-def test_table_mean_and_std_against_a_hand_computation(tmp_path):
-    files = [
-        _eval(tmp_path, "cpo_bc", 4, 0, 0.8, 0.70, 9.0, both=0.6),
-        _eval(tmp_path, "cpo_bc", 4, 1, 0.9, 0.80, 11.0, both=0.7),
-        _eval(tmp_path, "cpo_bc", 4, 2, 1.0, 0.75, None, both=0.8),  # no success: left out of the travel time
-        _eval(tmp_path, "trpo_bc", 3, 0, 0.5, 0.25, 7.5),
-        _eval(tmp_path, "lambda2", 4, None, 0.94, 1.0, 8.0, both=0.94),
-        _eval(tmp_path, "scripted", 4, None, 0.96, 0.87, 8.4),
-    ]
-    agg = plots.aggregate(plots.read_evals(files))
-    cell = agg[("cpo_bc", 4)]
-    # by hand: mean(0.8, 0.9, 1.0) = 0.9, population std = sqrt((0.01 + 0 + 0.01) / 3) = 0.08165
-    assert cell["success_rate"].mean == pytest.approx(0.9)
-    assert cell["success_rate"].std == pytest.approx(0.0816497, abs=1e-6)
-    assert cell["connectivity_rate"].std == pytest.approx(0.0408248, abs=1e-6)  # sqrt(0.005 / 3)
-    assert (cell["travel_time"].mean, cell["travel_time"].std, cell["travel_time"].n) == (10.0, 1.0, 2)
-    table = plots.format_table(agg)
-    lines = table.splitlines()
-    assert lines[0].startswith("| approach | source | N=3 success | N=3 connectivity | N=3 travel time (s) |")
-    row = next(ln for ln in lines if ln.startswith("| CPO+BC | ours |"))
-    assert "| 0.90 ± 0.08 | 0.75 ± 0.04 | 10.00 ± 1.00 | 0.70 ± 0.08 |" in row and row.endswith("| 0/3/0 |")
-    assert lines[0].endswith("N=5 success & connected | seeds (N=3/N=4/N=5) |")
-    paper = next(ln for ln in lines if ln.startswith("| CPO+BC | paper |"))  # the paper has no "both"
-    assert "| 0.87 | 0.73 | 7.28 | – | 0.88 | 0.77 | 8.70 | – | 0.82 | 0.71 | 9.16 | – |" in paper
-    trpo = next(ln for ln in lines if ln.startswith("| TRPO+BC | ours |"))
-    assert "| 0.50 | 0.25 | 7.50 | – | – |" in trpo  # one seed: the mean alone; an older JSON: no "both"
-    ordered = [ln.split("|")[1].strip() for ln in lines[2:]]
-    assert ordered.index("CPO") < ordered.index("TRPO+BC") < ordered.index("CPO+BC") < ordered.index(
-        "scripted go-to-goal") < ordered.index("lambda2 controller") == len(ordered) - 1
-    assert "| scripted go-to-goal | reference | – | – | – | – | 0.96 | 0.87 | 8.40 | – |" in table
-    assert "| lambda2 controller | reference | – | – | – | – | 0.94 | 1.00 | 8.00 | 0.94 | – |" in table
-
-
 def test_table_goes_between_the_markers_of_a_file(tmp_path):
     files = [_eval(tmp_path, "cpo", 3, 0, 0.1, 0.9, 12.0)]
     doc = tmp_path / "RESULTS.md"
@@ -221,8 +136,8 @@ def test_validation_runs_read_their_rows_and_band_over_seeds(tmp_path):
     b = _run(tmp_path / "runs", "cpo_bc", 3, 1, [1.0] * 4, [0.0] * 4)
     _validation_rows(a, [(1024, 0.2, 0.8, 0.1), (2048, 0.6, 0.4, 0.3)])
     _validation_rows(b, [(1024, 0.4, 0.6, 0.3), (2048, 0.8, 0.6, 0.5)])
-    runs = [plots.read_validation(d) for d in (a, b)]
-    x, mean, std = plots.seed_band(runs, "connected_success_rate")
+    runs = [reporting.read_validation(d) for d in (a, b)]
+    x, mean, std = reporting.seed_band(runs, "connected_success_rate")
     np.testing.assert_array_equal(x, [1024, 2048])
     np.testing.assert_allclose(mean, [0.2, 0.4])
     np.testing.assert_allclose(std, [0.1, 0.1])

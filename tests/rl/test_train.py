@@ -395,7 +395,7 @@ def _fake_run(path: Path, seed: int, rows: list[dict]) -> None:
 def test_plots_count_a_run_and_its_continuation_in_another_directory_once(tmp_path, capsys):
     from types import SimpleNamespace
 
-    from connav_rl import plots
+    from connav_rl import plots, reporting
 
     def rows(seed, updates, redo=None):
         return [{"update": u, "frames": FPB * u, "wall_time": 1.0 + u + seed / 10 + (0.5 if redo and u >= redo else 0),
@@ -411,7 +411,7 @@ def test_plots_count_a_run_and_its_continuation_in_another_directory_once(tmp_pa
     assert f"left out: {tmp_path / 'runs' / 'a'} (continued by {tmp_path / 'runs' / 'b'}" in capsys.readouterr().err
     with (tmp_path / "runs" / "c" / "metrics.jsonl").open("a") as f:
         f.write('{"update": 7, "fra')  # a run still writing its row
-    assert len(plots.read_run(tmp_path / "runs" / "c").rows) == 6
+    assert len(reporting.read_run(tmp_path / "runs" / "c").rows) == 6
 
 
 def _compose(*overrides: str):

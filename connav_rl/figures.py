@@ -1,0 +1,128 @@
+"""The matplotlib figures of ``python -m connav_rl.plots``: learning curves, validation curves, lambda2.
+
+Each function writes one PNG through matplotlib's object-oriented API (no pyplot: no GUI
+backend, no global state); matplotlib is imported inside the functions. The runs and their
+bands come from `connav_rl.reporting`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from connav_rl.reporting import Run, algo_label, group_runs, seed_band
+
+ALGO_COLOURS = {"cpo": "tab:blue", "trpo_bc": "tab:orange", "cpo_bc": "tab:green", "trpo_lag_bc": "tab:red"}
+
+CONNECTIVITY_THRESHOLD = 0.0
+"""lambda2 above this: connected (`connav_env.graph.LAMBDA2_ZERO` clamps round-off to 0)."""
+
+VALIDATION_PANELS = (("success_rate", "success rate"), ("connectivity_rate", "connectivity rate"),
+                     ("connected_success_rate", "connected-success rate"))
+"""(validation.jsonl key, panel title) of the validation figure."""
+
+
+def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
+    """The validation figure: one panel per `VALIDATION_PANELS` metric, a band per (algo, N) group.
+
+    Args:
+        runs: runs from `read_validation`.
+        out: PNG path.
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    fig = Figure(figsize=(12.0, 3.8), dpi=120, layout="constrained")
+    axes = fig.subplots(1, len(VALIDATION_PANELS), sharey=True)
+    groups = group_runs(runs)
+    several_sizes = len({n for _, n in groups}) > 1
+    for ax, (key, title) in zip(axes, VALIDATION_PANELS):
+        for (algo, n), members in groups.items():
+            x, mean, std = seed_band(members, key)
+            label = algo_label(algo) + (f" (N={n})" if several_sizes else "") + f", {len(members)} seed" + (
+                "s" if len(members) != 1 else "")
+            colour = ALGO_COLOURS.get(algo) if not several_sizes else None
+            (line,) = ax.plot(x, mean, marker=".", label=label, color=colour, lw=1.5)
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+        ax.set_title(title)
+        ax.set_xlabel("timesteps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+        ax.set_ylim(0.0, 1.0)
+    sizes = ", ".join(map(str, sorted({n for _, n in groups})))
+    axes[0].set_ylabel(f"deterministic, validation maps ({sizes} robots)")
+    axes[0].legend(fontsize=8)
+    return _save(fig, out)
+
+
+def plot_curves(runs: Sequence[Run], key: str, out: str | Path, ylabel: str, window: int = 10,
+                thresholds: Sequence[float] = ()) -> Path:
+    """One learning-curve figure: a mean line and std band per (algo, n_robots) group.
+
+    Args:
+        runs: the runs.
+        key: the metrics column to plot.
+        out: PNG path.
+        ylabel: y axis label.
+        window: smoothing window in updates.
+        thresholds: values drawn as black dashed horizontal lines (Fig. 5b's d).
+
+    Returns:
+        The path written.
+    """
+    fig, ax = _figure()
+    groups = group_runs(runs)
+    several_sizes = len({n for _, n in groups}) > 1
+    for (algo, n), members in groups.items():
+        x, mean, std = seed_band(members, key, window)
+        label = algo_label(algo) + (f" (N={n})" if several_sizes else "") + f", {len(members)} seed" + (
+            "s" if len(members) != 1 else "")
+        colour = ALGO_COLOURS.get(algo) if not several_sizes else None
+        (line,) = ax.plot(x, mean, label=label, color=colour, lw=1.5)
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+    for d in thresholds:
+        ax.axhline(d, color="black", ls="--", lw=1.2, label=f"threshold d = {d:g}")
+    ax.set_xlabel("timesteps")
+    ax.set_ylabel(ylabel)
+    sizes = sorted({n for _, n in groups})
+    ax.set_title(f"{', '.join(map(str, sizes))} robots, smoothed over {window} updates")
+    ax.legend(fontsize=8)
+    return _save(fig, out)
+
+
+# ----------------------------------------------------------------------------- lambda2
+
+
+def plot_lambda2(episodes: Sequence[dict], labels: Sequence[str], out: str | Path, title: str = "") -> Path:
+    """lambda2 against time for recorded episodes (`connav_rl.evaluate.record_episode`), Fig. 5c style."""
+    fig, ax = _figure()
+    for episode, label in zip(episodes, labels):
+        ax.plot(episode["time"], episode["lambda2"], drawstyle="steps-post", lw=1.5,
+                label=f"{label} ({episode['outcome']}, {episode['steps'] * episode['dt']:.1f} s)")
+    ax.axhline(CONNECTIVITY_THRESHOLD, color="black", ls="--", lw=1.2,
+               label="connectivity threshold (connected iff $\\lambda_2 > 0$)")
+    top = max(float(np.max(e["lambda2"])) for e in episodes)
+    ax.set_ylim(-0.05 * max(top, 1.0), 1.15 * max(top, 1.0))
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("algebraic connectivity $\\lambda_2$")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    return _save(fig, out)
+
+
+def _figure():
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global state
+
+    fig = Figure(figsize=(6.0, 4.0), dpi=120, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def _save(fig, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    return out

@@ -28,11 +28,11 @@ bench: install ## benchmarks: print a table and write bench/results.json
 demo: install ## animated GIF of a scripted team: docs/demo.gif
 	$(BIN)/python -m connav_env.demo --out docs/demo.gif
 
-sweep: install ## train the jobs of results/sweep_jobs.txt into results/runs/ (JOBS=2 at a time; resumable)
-	JOBS=$(or $(JOBS),2) PYTHON=$(BIN)/python results/sweep.sh
+sweep: install ## train the jobs of experiments/sweep_jobs.txt into results/runs/ (JOBS=2 at a time; resumable)
+	JOBS=$(or $(JOBS),2) PYTHON=$(BIN)/python experiments/sweep.sh
 
 ship: install ## copy results/runs/{cpo,trpo_bc,cpo_bc}_n{3,4,5}_s0/policy_best.pt (evaluated by make results) into connav_rl/data
-	$(BIN)/python results/ship_policies.py --algo cpo trpo_bc cpo_bc --seed 0 --n-robots 3 4 5
+	$(BIN)/python experiments/ship_policies.py --algo cpo trpo_bc cpo_bc --seed 0 --n-robots 3 4 5
 
 # ---- results (docs/RESULTS.md): finished training runs live in $(RUNS_DIR)/<algo>_n<N>_s<seed>/
 # (a run directory of python -m connav_rl.train with its policy.pt; see docs/RESULTS.md for the
@@ -54,7 +54,7 @@ RUNS := $(patsubst $(RUNS_DIR)/%/policy.pt,%,$(wildcard $(RUNS_DIR)/*/policy.pt)
 RUN_EVALS := $(RUNS:%=$(EVAL_DIR)/%.json)
 BEST_RUNS := $(filter $(RUNS),$(patsubst $(RUNS_DIR)/%/policy_best.pt,%,$(wildcard $(RUNS_DIR)/*/policy_best.pt)))
 BEST_EVALS := $(BEST_RUNS:%=$(EVAL_DIR)/best/%.json)
-# the experimental runs that clone the scripted controller (expert=scripted, results/sweep_jobs_scripted.txt)
+# the experimental runs that clone the scripted controller (expert=scripted, experiments/sweep_jobs_scripted.txt)
 SCRIPTED_DIR ?= results/runs_scripted
 SCRIPTED_RUNS := $(patsubst $(SCRIPTED_DIR)/%/policy.pt,%,$(wildcard $(SCRIPTED_DIR)/*/policy.pt))
 SCRIPTED_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/%.json)

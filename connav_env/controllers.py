@@ -82,7 +82,7 @@ formations) the gradient is not unique and each robot uses the eigenvector numpy
 Once the graph is split the gradient is 0 (no link spans the cut), so the controller
 maintains connectivity and does not restore it. Its gains (``gain = 0.1``,
 ``epsilon = 0.4``) were chosen on the validation maps
-(``results/diagnostics/lambda2_gains.py``), never on the test maps. On the 100 test maps
+(``experiments/diagnostics/lambda2_gains.py``), never on the test maps. On the 100 test maps
 (``python -m connav_rl.evaluate checkpoint=lambda2 n_robots=N``,
 ``results/eval/reference/lambda2_n{3,4,5}.json``) it kept the team connected in every
 episode for N = 3, 4 and 5, with success rates 0.97 / 0.94 / 0.93 and no collision; the

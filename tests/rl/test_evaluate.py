@@ -192,7 +192,7 @@ def test_shipped_loads_the_packaged_file_of_the_approach_and_team_size(run_dir, 
         policies.load_policy("shipped:cpo", 3)
     with pytest.raises(ConfigError, match=r"^checkpoint=shipped:ppo: no such shipped approach 'ppo'"):
         policies.load_policy("shipped:ppo", 3)
-    # the provenance's env_config (written by results/ship_policies.py) fixes the task
+    # the provenance's env_config (written by experiments/ship_policies.py) fixes the task
     meta = json.loads(shipped.with_suffix(".json").read_text())
     meta["env_config"] = dataclasses.asdict(EnvConfig(n_robots=3, goal_radius=0.9))
     shipped.with_suffix(".json").write_text(json.dumps(meta))

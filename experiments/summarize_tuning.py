@@ -1,6 +1,6 @@
-"""The training columns of the tables in this directory's README: run metrics at given timesteps.
+"""The training columns of the tables in results/tuning/README.md: run metrics at given timesteps.
 
-Usage (repository root): ``python results/tuning/summarize.py <run dir or metrics.jsonl> ...
+Usage (repository root): ``python experiments/summarize_tuning.py <run dir or metrics.jsonl> ...
 [--at 100000,200000,400000]`` prints, per run and per timestep T, the mean over the last
 10 updates at or before T of the training-batch metrics (``train/*`` of `metrics.jsonl`,
 stochastic policy): success, connectivity and collision rates, episode cost, and the

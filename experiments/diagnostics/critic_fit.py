@@ -1,6 +1,6 @@
 """How well do the critics predict returns of fresh batches, and what fit recipe does better?
 
-Usage (repository root): ``python results/diagnostics/critic_fit.py results/runs/cpo_bc_n3_s0
+Usage (repository root): ``python experiments/diagnostics/critic_fit.py results/runs/cpo_bc_n3_s0
 [--batches 8] [--held-out 2]`` writes ``results/diagnostics/critics_<run name>.json``.
 
 The run's final policy collects ``--batches`` batches (training maps, the run's config); the
@@ -21,6 +21,9 @@ import argparse
 import copy
 import json
 from pathlib import Path
+
+OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
+"""Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
 RECIPES = ((20, 1), (20, 4), (100, 1), (100, 4), (100, 6))
 
@@ -73,7 +76,7 @@ def main() -> None:
                     "ev_fit": explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
                     "ev_held_out": explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
             print(json.dumps(rows[-1]), flush=True)
-    target = Path(__file__).with_name(f"critics_{run.name}.json")
+    target = OUT_DIR / f"critics_{run.name}.json"
     target.write_text(json.dumps({"run": str(run), "batches": args.batches, "held_out": args.held_out,
                                   "rows": rows}, indent=1) + "\n")
     print(f"wrote {target}")

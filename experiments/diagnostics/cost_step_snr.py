@@ -1,6 +1,6 @@
 """How much of the CPO step's inputs is signal: g and b of independent batches of one fixed policy.
 
-Usage (repository root): ``python results/diagnostics/cost_step_snr.py results/runs/cpo_bc_n3_s0
+Usage (repository root): ``python experiments/diagnostics/cost_step_snr.py results/runs/cpo_bc_n3_s0
 [--batches 4] [--advantage td0] [--num-envs 64]`` writes
 ``results/diagnostics/snr_<run name>[_envs<K>].json`` and prints one row per advantage
 estimator, Fisher damping and parameter subspace.
@@ -34,6 +34,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
+"""Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
 
 def main() -> None:
@@ -109,7 +112,7 @@ def main() -> None:
                "c": c, "c_per_batch": cs,
                "recovery_threshold": c * c / (2 * loss.max_kl), "rows": rows}
     suffix = f"_envs{args.num_envs}" if args.num_envs is not None else ""
-    target = Path(__file__).with_name(f"snr_{run.name}{suffix}.json")
+    target = OUT_DIR / f"snr_{run.name}{suffix}.json"
     target.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"recovery threshold c^2 / (2 delta) = {summary['recovery_threshold']:.0f}; wrote {target}")
 

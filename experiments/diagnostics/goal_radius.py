@@ -1,6 +1,6 @@
 """The goal-radius check behind R_g = 1.0 m: reference policies on the *training* maps at R_g 0.8 and 1.0.
 
-Usage (repository root): ``python results/diagnostics/goal_radius.py`` writes
+Usage (repository root): ``python experiments/diagnostics/goal_radius.py`` writes
 ``results/diagnostics/goal_radius.json`` and prints one line per (policy, N, R_g): the
 shipped expert on every robot and the scripted go-to-goal controller, 3 to 5 robots, one
 deterministic episode on each of the 100 training maps (the test maps are not used).
@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+
+OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
+"""Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
 KEYS = ("success_rate", "connectivity_rate", "collision_rate", "timeout_rate", "travel_time")
 
@@ -39,7 +42,7 @@ def main() -> None:
                 row = {"policy": name, "n_robots": n, "goal_radius": radius, **{k: res[k] for k in KEYS}}
                 rows.append(row)
                 print(json.dumps(row))
-    target = Path(__file__).with_name("goal_radius.json")
+    target = OUT_DIR / "goal_radius.json"
     target.write_text(json.dumps(rows, indent=1) + "\n")
     print(f"wrote {target}")
 

@@ -1,6 +1,6 @@
 """Does a CPO cost step lower the cost it predicts? Predicted against measured J_c of one step.
 
-Usage (repository root): ``python results/diagnostics/cost_step_effect.py results/runs/cpo_bc_n3_s0
+Usage (repository root): ``python experiments/diagnostics/cost_step_effect.py results/runs/cpo_bc_n3_s0
 [--batches 6] [--pool K] [--subspace all|trunk|head]`` writes
 ``results/diagnostics/effect_<run name>[_pool<K>][_<subspace>].json`` and prints a summary.
 
@@ -30,6 +30,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
+"""Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
 
 def main() -> None:
@@ -128,7 +131,7 @@ def main() -> None:
               f"KL {info['kl']:.4f}", flush=True)
     suffix = (f"_pool{args.pool}" if args.pool > 1 else "") + \
         (f"_{args.subspace}" if args.subspace != "all" else "")
-    target = Path(__file__).with_name(f"effect_{run.name}{suffix}.json")
+    target = OUT_DIR / f"effect_{run.name}{suffix}.json"
     target.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {target}")
 

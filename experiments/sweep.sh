@@ -2,10 +2,10 @@
 # Run the training jobs of a jobs file, JOBS at a time, into $RUNS_DIR/<algo>_n<N>_s<seed>/.
 # A jobs line is: algo n_robots seed total_frames [more overrides, e.g. expert=scripted].
 # A job whose run directory already holds policy.pt is skipped; a killed one resumes from its checkpoint.
-# Usage: results/sweep.sh [jobs file] (env: JOBS=2, PYTHON=.venv/bin/python, RUNS_DIR=results/runs)
+# Usage: experiments/sweep.sh [jobs file] (env: JOBS=2, PYTHON=.venv/bin/python, RUNS_DIR=results/runs)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-JOBS_FILE=${1:-results/sweep_jobs.txt}
+JOBS_FILE=${1:-experiments/sweep_jobs.txt}
 PY=${PYTHON:-.venv/bin/python}
 export RUNS_DIR=${RUNS_DIR:-results/runs}
 export OMP_NUM_THREADS=1

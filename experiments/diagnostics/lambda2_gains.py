@@ -2,7 +2,7 @@
 
 Usage (repository root)::
 
-    python results/diagnostics/lambda2_gains.py
+    python experiments/diagnostics/lambda2_gains.py
 
 plays `connav_env.controllers.lambda2_controller` with every pair of ``gain`` (the size of
 the connectivity term, m^2/s) and ``epsilon`` (the lambda2 threshold of its
@@ -164,8 +164,8 @@ def main(argv: list[str] | None = None) -> dict:
     defaults = {k: v.default for k, v in inspect.signature(lambda2_controller).parameters.items()
                 if k in ("gain", "epsilon")}
     doc = {
-        "what": "lambda2_controller gain study on validation maps (results/diagnostics/lambda2_gains.py)",
-        "command": "python results/diagnostics/lambda2_gains.py",
+        "what": "lambda2_controller gain study on validation maps (experiments/diagnostics/lambda2_gains.py)",
+        "command": "python experiments/diagnostics/lambda2_gains.py",
         "maps": {"map_seed": args.map_seed, "n_maps": args.n_maps},
         "team_sizes": list(TEAM_SIZES),
         "rule": "highest connected-success rate averaged over the team sizes and over the setting and "

@@ -1,6 +1,6 @@
 """Why the connectivity constraint hardly binds: the CPO dual's inputs on fresh batches of a run.
 
-Usage (repository root): ``python results/diagnostics/cpo_terms.py results/runs/cpo_bc_n3_s0 [--batches 3]``
+Usage (repository root): ``python experiments/diagnostics/cpo_terms.py results/runs/cpo_bc_n3_s0 [--batches 3]``
 writes ``results/diagnostics/<run name>.json`` and prints a summary.
 
 For each fresh 2048-step batch of the run's final policy (training maps, the run's config) it
@@ -16,6 +16,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
+"""Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
 
 def steps_to_termination(done, terminated):
@@ -69,7 +72,7 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row))
     collector.shutdown()
-    target = Path(__file__).with_name(f"{run.name}.json")
+    target = OUT_DIR / f"{run.name}.json"
     target.write_text(json.dumps({"run": str(run), "batches": rows}, indent=1) + "\n")
     print(f"wrote {target}")
 

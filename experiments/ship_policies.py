@@ -2,7 +2,7 @@
 
 Usage (from the repository root, after ``make results`` evaluated the runs)::
 
-    python results/ship_policies.py [--algo cpo trpo_bc cpo_bc] [--seed 0] [--n-robots 3 4 5] \
+    python experiments/ship_policies.py [--algo cpo trpo_bc cpo_bc] [--seed 0] [--n-robots 3 4 5] \
         [--policy best|final]
 
 For each approach and team size N it copies the run's ``policy_best.pt`` (``--policy best``,

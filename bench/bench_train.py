@@ -3,7 +3,7 @@
 Runs `connav_rl.train.run` for a few batches (validation and logging off, nothing else
 changed) for each team size and reads the per-batch phase times the trainer writes to
 ``metrics.jsonl``: ``time_collect`` (the TorchRL collector's rollout), ``time_expert``
-(the BC labels), and `CPOLoss.update`'s ``time_advantages``, ``time_gradients`` (g, b and
+(the BC labels), and `CPOUpdate.step`'s ``time_advantages``, ``time_gradients`` (g, b and
 the Fisher product's factors), ``time_cpo_step`` (the CG solves and the dual),
 ``time_line_search`` and ``time_critics`` (both L-BFGS fits). The first batch is a warm-up
 (numba and allocator) and is left out. Timesteps are team timesteps, the paper's unit.

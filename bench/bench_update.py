@@ -1,4 +1,4 @@
-"""Wall time of one full CPO+BC update (`CPOLoss.update`) on a paper-sized batch; not a test.
+"""Wall time of one full CPO+BC update (`CPOUpdate.step`) on a paper-sized batch; not a test.
 
 N_batch counts timesteps of the *team* (paper Table II: 2048): a batch of 2048 timesteps
 of 4 robots is 8192 robot-transitions, laid out as ``[envs, T]`` with the robots in the
@@ -66,25 +66,25 @@ def make_batch(cfg, actor, team_steps: int, envs: int, seed: int = 0):
     return td
 
 
-def count_flops(run, loss, state: dict) -> tuple[float, dict[str, float]]:
+def count_flops(run, update, state: dict) -> tuple[float, dict[str, float]]:
     """Floating-point operations of one ``run()`` (an update), by torch's FLOP counter.
 
     Counts the matrix products and convolutions (forward and backward), which are nearly
     all of an update's arithmetic; the networks are reset to ``state`` first.
 
     Returns:
-        The total and the FLOPs of each phase of `CPOLoss.update` (``time_*`` names).
+        The total and the FLOPs of each phase of `CPOUpdate.step` (``time_*`` names).
     """
     from torch.utils.flop_counter import FlopCounterMode
 
-    loss.load_state_dict(state)
+    update.loss.load_state_dict(state)
     marks: list[tuple[str, float]] = []
     with FlopCounterMode(display=False) as counter:
-        loss.phase_hook = lambda name: marks.append((name, float(counter.get_total_flops())))
+        update.phase_hook = lambda name: marks.append((name, float(counter.get_total_flops())))
         try:
             run()
         finally:
-            loss.phase_hook = None
+            update.phase_hook = None
     per_phase, last = {}, 0.0
     for name, total in marks:
         per_phase[name], last = total - last, total
@@ -108,7 +108,7 @@ def matmul_gflops(n: int = 1024, repeats: int = 9) -> float:
 def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repeats: int = 7,
                  cg_iters: int = 10, fvp_subsample: int = 5, critic_iters: int = 20,
                  threads: int = 1, seed: int = 0, fisher: str = "auto") -> dict:
-    """Median wall time of `CPOLoss.update` (seconds) and of each of its phases.
+    """Median wall time of `CPOUpdate.step` (seconds) and of each of its phases.
 
     Args:
         team_steps: N_batch, timesteps of the team.
@@ -120,7 +120,7 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
         critic_iters: L-BFGS iterations per critic fit.
         threads: torch intra-op threads (set with `connav_rl.runlog.set_threads`).
         seed: data and network seed.
-        fisher: `CPOLoss`'s ``fisher`` (``auto``, ``layerwise``, ``analytic``, ``autograd``).
+        fisher: `CPOUpdateConfig.fisher` (``auto``, ``layerwise``, ``analytic``, ``autograd``).
 
     Returns:
         A dict with ``median_s``, ``runs_s``, ``phases_s`` (medians), the Fisher product
@@ -134,20 +134,16 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
     from connav_env.config import EnvConfig
     from connav_rl.configs import AlgoConfig
     from connav_rl.models import make_actor, make_critic
-    from connav_rl.objectives import CONNAV_KEYS, CPOLoss
+    from connav_rl.objectives import CONNAV_KEYS, CPOLoss, CPOUpdate
 
     torch.manual_seed(seed)
     cfg = EnvConfig(n_robots=n_robots)
     actor = make_actor(cfg)
-    algo = AlgoConfig()  # the training defaults (conf/algo/cpo_bc.yaml), not CPOLoss's own
-    loss = CPOLoss(actor, make_critic(cfg, "state_value"), make_critic(cfg, "cost_value"),
-                   lambda_e=algo.lambda_e, max_kl=algo.max_kl, cost_limit=algo.cost_limit,
-                   gamma=algo.gamma, gamma_c=algo.gamma_c, damping=algo.damping,
-                   advantage=algo.advantage, gae_lambda=algo.gae_lambda,
-                   cost_units=algo.cost_units, cost_terminal=algo.cost_terminal,
-                   debias_dual=algo.debias_dual, cg_iters=cg_iters,
-                   fvp_subsample=fvp_subsample, critic_iters=critic_iters, fisher=fisher)
+    algo = AlgoConfig(cg_iters=cg_iters, fvp_subsample=fvp_subsample, critic_iters=critic_iters,
+                      fisher=fisher)  # the training defaults otherwise (conf/algo/cpo_bc.yaml)
+    loss = CPOLoss.from_config(actor, make_critic(cfg, "state_value"), make_critic(cfg, "cost_value"), algo)
     loss.set_keys(**CONNAV_KEYS)
+    update = CPOUpdate.from_config(loss, algo)
     batch = make_batch(cfg, actor, team_steps, envs, seed)
     state = {k: v.clone() for k, v in loss.state_dict().items()}
     runs, phases, backtracks = [], [], []
@@ -156,13 +152,13 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
         loss.load_state_dict(state)  # every run updates the same networks on the same batch
         td = batch.clone()
         t0 = time.perf_counter()
-        out = loss.update(td)
+        out = update.step(td)
         dt = time.perf_counter() - t0
         if k:  # the first run warms up allocators and autograd
             runs.append(dt)
             phases.append({key: float(v) for key, v in out.items() if key.startswith("time_")})
             backtracks.append(int(out["backtracks"]))
-    flops, phase_flops = count_flops(lambda: loss.update(batch.clone()), loss, state)
+    flops, phase_flops = count_flops(lambda: update.step(batch.clone()), update, state)
     peak = matmul_gflops()
     phases_s = {key: statistics.median(p[key] for p in phases) for key in phases[0]}
     return {
@@ -175,7 +171,7 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
         "team_steps": team_steps, "n_robots": n_robots,
         "robot_transitions": (team_steps // envs) * envs * n_robots, "envs": envs,
         "cg_iters": cg_iters, "fvp_subsample": fvp_subsample, "critic_iters": critic_iters,
-        "fisher": fisher, "fisher_used": loss.last_fisher,
+        "fisher": fisher, "fisher_used": update.last_fisher,
         "threads": torch.get_num_threads(), "torch": torch.__version__,
         "median_s": statistics.median(runs), "runs_s": runs,
         "phases_s": phases_s,
@@ -202,7 +198,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     res = bench_update(args.team_steps, args.robots, args.envs, args.repeats, args.cg_iters,
                        args.fvp_subsample, args.critic_iters, args.threads, fisher=args.fisher)
-    print(f"CPOLoss.update: {res['team_steps']} team steps x {res['n_robots']} robots = "
+    print(f"CPOUpdate.step: {res['team_steps']} team steps x {res['n_robots']} robots = "
           f"{res['robot_transitions']} transitions, CG {res['cg_iters']}, fvp_subsample "
           f"{res['fvp_subsample']} ({res['fisher_used']} Fisher), L-BFGS "
           f"{res['critic_iters']}, {res['threads']} threads")

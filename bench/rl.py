@@ -12,7 +12,7 @@ UPDATE_ROW = "CPO+BC update, 2048 team steps x 4 robots, s"
 
 
 def bench_rl(repeats: int, quick: bool = False) -> dict:
-    """Median time of `CPOLoss.update` at N_batch = 2048 team steps x 4 robots, one thread.
+    """Median time of `CPOUpdate.step` at N_batch = 2048 team steps x 4 robots, one thread.
 
     The batch size is the point of the number, so ``quick`` keeps it and only cuts the
     timed runs to one. Runs `connav_rl.runlog.set_threads` first: `bench.run` steps the

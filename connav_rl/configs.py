@@ -21,6 +21,9 @@ from hydra.core.config_store import ConfigStore
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
+from connav_rl.objectives.cpo import CPOLossConfig
+from connav_rl.objectives.cpo_update import CPOUpdateConfig
+
 CONF_DIR = str(
     next(p for p in (Path(__file__).parent / "conf", Path(__file__).parents[1] / "conf")
          if (p / "config.yaml").is_file())
@@ -79,69 +82,40 @@ class ExpertConfig:
 
 
 @dataclass
-class AlgoConfig:
+class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
     """One of the paper's algorithms (section IV-A): ``cpo``, ``trpo_bc`` or ``cpo_bc``.
 
-    Defaults are Table II of the paper except two choices measured here (README,
-    "Deviations from the paper"): GAE(0.95) advantages instead of Algorithm 1's one-step
-    TD (``advantage=td0`` restores it), and the BC weight of the ``*_bc`` algorithms,
-    lambda_e = 1.0 instead of 0.1, because our advantages are standardised (the paper does
-    not say how its advantages are scaled, which sets what lambda_e means).
+    Every field but the two below is a field of `connav_rl.objectives.cpo.CPOLossConfig`
+    (the loss terms: ``lambda_e``, ``constrained``, ``cost_limit``, the discounts, the
+    advantages, ``cost_units``, ``cost_terminal``, ``lagrangian_lr``) or of
+    `connav_rl.objectives.cpo_update.CPOUpdateConfig` (the step: ``max_kl``, ``damping``,
+    ``cg_iters``, the line search, ``fvp_subsample``, ``fisher``, ``chunk_size``,
+    ``debias_dual``, the critic fits), which hold their defaults and checks: the training
+    builds `CPOLoss.from_config` and `CPOUpdate.from_config` from this one object. The
+    defaults are Table II of the paper except where the README's "Deviations from the
+    paper" gives a measured reason.
 
     Attributes:
         name: the algorithm's name (set by the ``algo`` group's file).
-        constrained: CPO (True) or TRPO (False).
-        lambda_e: BC weight (Eq. 10); 0 switches BC off.
         frames_per_batch: N_batch, team timesteps per update.
-        max_kl: trust region eta.
-        cost_limit: d, in the units of ``cost_units`` (per step: the allowed fraction of
-            disconnected team timesteps).
-        gamma: reward discount.
-        gamma_c: cost discount.
-        critic_lr: L-BFGS step size.
-        critic_iters: L-BFGS iterations per critic fit.
-        damping: Fisher damping.
-        cg_iters: conjugate-gradient iterations.
-        advantage: ``td0`` (Algorithm 1) or ``gae``.
-        gae_lambda: lambda of GAE.
-        cost_gae_lambda: lambda of GAE for the cost advantages; None: ``gae_lambda``.
-        fvp_subsample: Fisher-vector product on every k-th team timestep (an
-            approximation of the Fisher only; g, b and the line search's KL use the
-            whole batch). 5: the CPO reference code's ``subsample_factor=0.2`` and
-            OpenAI baselines' TRPO ``[::5]``; 1: exact, about 2.5x slower per update.
-        fisher: Fisher-vector product, ``auto``, ``layerwise``, ``analytic`` or ``autograd``
-            (all exact; see `connav_rl.objectives.fisher`).
-        cost_units: ``step`` (J_c, d, c and b per team timestep; default) or ``episode``
-            (per trajectory, the other reading of Eq. 8; README, "Deviations").
-        cost_terminal: ``continue`` (an episode's end is a truncation for the cost: V_c
-            bootstraps from the final observation; default) or ``end`` (as for the reward).
-        debias_dual: cross-fitted r and s in the CPO dual (`CPOLoss`'s ``debias_dual``).
-        lagrangian_lr: experimental, 0 = off (not the paper's method): with
-            ``constrained: false``, a Lagrangian cost penalty with this dual-ascent rate per
-            unit of ``J_c - d`` (`CPOLoss`'s ``lagrangian_lr``; algo ``trpo_lag_bc``).
     """
 
     name: str = "cpo_bc"
-    constrained: bool = True
-    lambda_e: float = 1.0
     frames_per_batch: int = 2048
-    max_kl: float = 0.01
-    cost_limit: float = 0.1
-    gamma: float = 0.99
-    gamma_c: float = 0.999
-    critic_lr: float = 0.1
-    critic_iters: int = 20
-    damping: float = 0.1
-    cg_iters: int = 10
-    advantage: str = "gae"
-    gae_lambda: float = 0.95
-    cost_gae_lambda: float | None = None
-    fvp_subsample: int = 5
-    fisher: str = "auto"
-    cost_units: str = "step"
-    cost_terminal: str = "continue"
-    debias_dual: bool = True
-    lagrangian_lr: float = 0.0
+
+
+def validate_algo(algo) -> None:
+    """Range checks of the ``algo`` options (the components' own checks, named ``algo.<option>``).
+
+    Raises:
+        ConfigError: naming the first bad option.
+    """
+    for component in (CPOLossConfig, CPOUpdateConfig):
+        values = component(**{f.name: algo[f.name] for f in fields(component)})
+        try:
+            values.validate(prefix="algo.")
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
 
 
 @dataclass
@@ -227,32 +201,7 @@ def validate_train(cfg) -> None:
     if algo.frames_per_batch <= 0 or algo.frames_per_batch % cfg.num_envs:
         raise ConfigError(f"algo.frames_per_batch must be a positive multiple of num_envs "
                           f"({cfg.num_envs}), got {algo.frames_per_batch}")
-    if algo.cost_limit < 0:
-        raise ConfigError(f"algo.cost_limit (d) must be >= 0, got {algo.cost_limit}")
-    if algo.lambda_e < 0:
-        raise ConfigError(f"algo.lambda_e must be >= 0, got {algo.lambda_e}")
-    if not algo.max_kl > 0:
-        raise ConfigError(f"algo.max_kl must be > 0, got {algo.max_kl}")
-    for name in ("gamma", "gamma_c"):
-        if not 0 < getattr(algo, name) < 1:
-            raise ConfigError(f"algo.{name} must be in (0, 1), got {getattr(algo, name)}")
-    if algo.fisher not in ("auto", "layerwise", "analytic", "autograd"):
-        raise ConfigError(f"algo.fisher must be auto, layerwise, analytic or autograd, got {algo.fisher!r}")
-    if algo.advantage not in ("td0", "gae"):
-        raise ConfigError(f"algo.advantage must be td0 or gae, got {algo.advantage!r}")
-    for name in ("gae_lambda", "cost_gae_lambda"):
-        value = getattr(algo, name)
-        if value is not None and not 0 <= value <= 1:
-            raise ConfigError(f"algo.{name} must be in [0, 1], got {value}")
-    if not algo.lagrangian_lr >= 0:
-        raise ConfigError(f"algo.lagrangian_lr must be >= 0, got {algo.lagrangian_lr}")
-    if algo.lagrangian_lr > 0 and algo.constrained:
-        raise ConfigError("algo.lagrangian_lr > 0 needs algo.constrained=false (the penalty replaces "
-                          "the CPO constraint; algo=trpo_lag_bc)")
-    if algo.cost_units not in ("step", "episode"):
-        raise ConfigError(f"algo.cost_units must be step or episode, got {algo.cost_units!r}")
-    if algo.cost_terminal not in ("continue", "end"):
-        raise ConfigError(f"algo.cost_terminal must be continue or end, got {algo.cost_terminal!r}")
+    validate_algo(algo)
     if cfg.env.split not in ("train", "test", "random"):
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:

@@ -3,7 +3,7 @@
 Algorithm 1 of the paper on TorchRL: a `Collector` gathers ``algo.frames_per_batch``
 team timesteps (Table II: N_batch = 2048) from `ConnavEnv` (the 100 training maps by
 default), the frozen expert labels every robot's observation with pi_E(o~) for the BC
-term (``algo.lambda_e > 0``), and `CPOLoss.update` takes one CPO / TRPO step and fits
+term (``algo.lambda_e > 0``), and `CPOUpdate.step` takes one CPO / TRPO step and fits
 both critics by L-BFGS. ``algo`` is ``cpo``, ``trpo_bc`` or ``cpo_bc`` (``conf/algo/``).
 
 The run directory (``runs/<algo>_n<N>_s<seed>/<time>`` or a multirun subdir) holds:
@@ -35,7 +35,7 @@ actor.
 ``wall_time`` and ``timesteps_per_s`` include the validations (about 1.4 s each for 100
 maps on a 2-core machine; ``wall_s`` in ``validation.jsonl``). Each row also holds the
 seconds of that batch's phases: ``time_collect`` (the collector's rollout),
-``time_expert`` (the BC labels) and `CPOLoss.update`'s ``time_advantages``,
+``time_expert`` (the BC labels) and `CPOUpdate.step`'s ``time_advantages``,
 ``time_gradients``, ``time_cpo_step``, ``time_line_search`` and ``time_critics``.
 
 Checkpoints are written atomically every ``checkpoint_every`` updates and at the end:
@@ -86,6 +86,7 @@ if TYPE_CHECKING:
 
     from connav_rl.envs import ConnavEnv
     from connav_rl.objectives.cpo import CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
 
 # torch, torchrl and the simulator are imported where they are used, so that a config
 # error is reported before the seconds that importing them takes.
@@ -114,8 +115,8 @@ def episode_metrics(batch: TensorDict, dt: float) -> dict:
     return out
 
 
-def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
-    """The env, the loss module (holding actor and critics) and the expert (or None).
+def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
+    """The env, the loss module (holding actor and critics), its Algorithm 1 update and the expert (or None).
 
     Raises:
         ConfigError: the env options are rejected by the env, or the expert is missing.
@@ -124,6 +125,7 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
     from connav_rl.expert import load_expert
     from connav_rl.models import make_actor, make_critic
     from connav_rl.objectives.cpo import CONNAV_KEYS, CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
 
     env_kwargs = dict(OmegaConf.to_container(cfg.env))
     try:
@@ -132,19 +134,10 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
         raise configs.ConfigError(f"env: {err}") from err
     env_cfg = env.cfg  # the env's constants (beams, lidar range, ...) shape the networks
     algo = cfg.algo
-    loss = CPOLoss(
-        make_actor(env_cfg), make_critic(env_cfg, "state_value"),
-        make_critic(env_cfg, "cost_value"), lambda_e=algo.lambda_e,
-        constrained=algo.constrained, max_kl=algo.max_kl, cost_limit=algo.cost_limit,
-        gamma=algo.gamma, gamma_c=algo.gamma_c, damping=algo.damping, cg_iters=algo.cg_iters,
-        advantage=algo.advantage, gae_lambda=algo.gae_lambda,
-        cost_gae_lambda=algo.cost_gae_lambda, fvp_subsample=algo.fvp_subsample,
-        fisher=algo.fisher,
-        critic_lr=algo.critic_lr, critic_iters=algo.critic_iters, cost_units=algo.cost_units,
-        cost_terminal=algo.cost_terminal, debias_dual=algo.debias_dual,
-        lagrangian_lr=algo.lagrangian_lr,
-    )
+    loss = CPOLoss.from_config(make_actor(env_cfg), make_critic(env_cfg, "state_value"),
+                               make_critic(env_cfg, "cost_value"), algo)
     loss.set_keys(**CONNAV_KEYS)
+    update = CPOUpdate.from_config(loss, algo)
     expert = None
     if algo.lambda_e > 0 and cfg.expert == "scripted":  # experimental, not the paper's pi_E
         from connav_rl.expert import ScriptedTeacher
@@ -157,7 +150,7 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, object]:
             raise configs.ConfigError(
                 f"expert: {err} (algo {algo.name} needs the BC expert; pass expert=<path to "
                 f"expert.pt>, made by python -m connav_rl.train_expert)") from err
-    return env, loss, expert
+    return env, loss, update, expert
 
 
 ENV_CONFIG_FILE = "env_config.json"
@@ -187,7 +180,7 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
                 "predicted_cost_change_dual": "predicted_cost_change_dual",
                 "action_speed": "action_speed", "expert_speed": "expert_speed",
                 "predicted_kl": "predicted_kl"}
-"""`CPOLoss.update` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
+"""`CPOUpdate.step` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
 batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean cost of the
 episodes that ended."""
 
@@ -499,7 +492,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     validation_path = run_dir / VALIDATION_FILE
     log_file = run_dir / LOG_FILE
     env_kwargs = dict(OmegaConf.to_container(cfg.env))
-    env, loss, expert = build(cfg)
+    env, loss, update, expert = build(cfg)
     frames, updates, wall = 0, 0, 0.0
     logger_id = None
     # validation state: frames of the last validation, best score and its actor's weights
@@ -580,7 +573,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             if expert is not None:
                 batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
             t_labelled = time.perf_counter()
-            out = loss.update(batch, fit_critics=False)
+            out = update.step(batch, fit_critics=False)
             # the policy has stepped: the next batch is on-policy already, so it is collected
             # while the critics are fitted (collect_ahead; the same batches either way)
             ahead: dict = {}
@@ -589,7 +582,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
                 worker.start()
             t_fit = time.perf_counter()
             try:
-                fitted = loss.fit_critics(batch)
+                fitted = update.fit_critics(batch)
             finally:
                 time_critics = time.perf_counter() - t_fit
                 if worker is not None:

@@ -12,7 +12,7 @@ two candidate steps:
 * ``recovery``: CPO's infeasible-recovery step ``-sqrt(2 delta / s) H^-1 b``, the largest cut
   of the linearised cost inside the trust region; predicted change of J_c: ``b.x``;
 * ``ascent``: the control, the same step with the opposite sign (predicted: ``-b.x``);
-* ``cpo``: the step `CPOLoss.update` would take (`cpo_step` with the batch's ``c``).
+* ``cpo``: the step `CPOUpdate.step` would take (`cpo_step` with the batch's ``c``).
 
 ``--subspace``: g, b and the Fisher restricted to a block of layers (`cost_step_snr.subspace_masks`).
 
@@ -46,11 +46,12 @@ def main() -> None:
     from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
-    cfg, env, loss, expert = load_run(run, 777)
+    cfg, env, loss, update, expert = load_run(run, 777)
     import torch
     from torchrl.collectors import Collector
 
-    from connav_rl.objectives.cpo import _sum_kl, flat_params, set_flat_params
+    from connav_rl.objectives.cpo import sum_kl
+    from connav_rl.objectives.cpo_update import flat_params, set_flat_params
     from connav_rl.objectives.trust_region import cpo_step, flat_grad
     params = loss.actor_params
     old = flat_params(params).clone()
@@ -79,14 +80,14 @@ def main() -> None:
         if expert is not None:
             batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
         loss.compute_advantages(batch)
-        prepared = loss._prepare(batch)
-        for rows in loss._row_chunks(prepared):
-            dist, _ = loss._dist_pair(prepared.td[rows])
-            surr = loss._surrogates(dist, prepared, rows)
+        prepared = loss.prepare(batch)
+        for rows in update.row_chunks(prepared):
+            dist, _ = loss.dist_pair(prepared.td[rows])
+            surr = loss.surrogates(dist, prepared, rows)
             g += flat_grad(surr["objective"], params, retain_graph=True) / len(pooled)
             b += flat_grad(surr["cost_surrogate"], params) / len(pooled)
-    prepared = loss._prepare(pooled[0])  # the Fisher, c and the KL check use the first batch
-    fvp = loss._fisher_product(loss._fisher_kind(prepared), prepared, loss._row_chunks(prepared), None)
+    prepared = loss.prepare(pooled[0])  # the Fisher, c and the KL check use the first batch
+    fvp = update.fisher_product(update.fisher_kind(prepared), prepared, update.row_chunks(prepared), None)
     c = prepared.stats.episode_cost - loss.cost_limit
     if args.subspace != "all":
         from cost_step_snr import subspace_masks  # this directory is on sys.path
@@ -95,8 +96,8 @@ def main() -> None:
         g, b, fvp = m * g, m * b, (lambda v, full=fvp: m * full(m * v))
     steps = {}
     for name, c_used in (("recovery", 1e9), ("cpo", c)):  # c = 1e9 forces the recovery case
-        x, case, info = cpo_step(g, b, c_used, fvp, loss.max_kl, cg_iters=loss.cg_iters,
-                                 damping=loss.damping)
+        x, case, info = cpo_step(g, b, c_used, fvp, update.max_kl, cg_iters=update.cg_iters,
+                                 damping=update.damping)
         steps[name] = (x, {"case": int(case), "predicted_cost_change": info["predicted_cost_change"],
                            "predicted_kl": info["predicted_kl"], "s": info["s"], "r": info["r"]})
         if name == "recovery":
@@ -105,17 +106,17 @@ def main() -> None:
 
     def kl_of(x: torch.Tensor) -> float:
         with torch.no_grad():
-            olds = [loss._dist_pair(prepared.td[rows], grad=False)[1] for rows in loss._row_chunks(prepared)]
+            olds = [loss.dist_pair(prepared.td[rows], grad=False)[1] for rows in update.row_chunks(prepared)]
             set_flat_params(params, old + x)
-            kl = sum(float(_sum_kl(o, loss.actor_network.get_dist(prepared.td[rows]),
+            kl = sum(float(sum_kl(o, loss.actor_network.get_dist(prepared.td[rows]),
                                    prepared.adv[rows].shape, prepared.action[rows]))
-                     for o, rows in zip(olds, loss._row_chunks(prepared), strict=True))
+                     for o, rows in zip(olds, update.row_chunks(prepared), strict=True))
             set_flat_params(params, old)
         return kl / prepared.n_samples
 
     seed = cfg.seed + 2000
     result = {"run": str(run), "batches": args.batches, "pool": args.pool, "subspace": args.subspace,
-              "c": c, "max_kl": loss.max_kl,
+              "c": c, "max_kl": update.max_kl,
               "old": measured_cost(collect(args.batches, seed))}
     print(f"old policy: J_c = {result['old']['J_c']:.2f} +- {result['old']['sem']:.2f}", flush=True)
     for name, (x, info) in steps.items():

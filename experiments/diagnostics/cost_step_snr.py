@@ -55,11 +55,11 @@ def main() -> None:
     from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
-    cfg, env, loss, expert = load_run(run, 54321, num_envs=args.num_envs)
+    cfg, env, loss, update, expert = load_run(run, 54321, num_envs=args.num_envs)
     import torch
     from torchrl.collectors import Collector
 
-    from connav_rl.objectives.cpo import flat_params
+    from connav_rl.objectives.cpo_update import flat_params
     from connav_rl.objectives.trust_region import flat_grad
     collector = Collector(env, loss.actor_network, frames_per_batch=cfg.algo.frames_per_batch,
                           total_frames=cfg.algo.frames_per_batch * args.batches * args.stride,
@@ -76,41 +76,41 @@ def main() -> None:
         if expert is not None:
             batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
         for mode, lam in variants:
-            loss.advantage_mode, loss.gae_lambda = mode, lam
+            loss.advantage, loss.gae_lambda = mode, lam
             loss.compute_advantages(batch)
-            prepared = loss._prepare(batch)
+            prepared = loss.prepare(batch)
             g = torch.zeros_like(flat_params(params))
             b = torch.zeros_like(g)
-            for rows in loss._row_chunks(prepared):
-                dist, _ = loss._dist_pair(prepared.td[rows])
-                surr = loss._surrogates(dist, prepared, rows)
+            for rows in update.row_chunks(prepared):
+                dist, _ = loss.dist_pair(prepared.td[rows])
+                surr = loss.surrogates(dist, prepared, rows)
                 g += flat_grad(surr["objective"], params, retain_graph=True)
                 b += flat_grad(surr["cost_surrogate"], params)
             grads[(mode, lam)][0].append(g)
             grads[(mode, lam)][1].append(b)
         cs.append(prepared.stats.episode_cost - loss.cost_limit)
         if fvp0 is None:
-            kind = loss._fisher_kind(prepared)
-            fvp0 = loss._fisher_product(kind, prepared, loss._row_chunks(prepared), None)
+            kind = update.fisher_kind(prepared)
+            fvp0 = update.fisher_product(kind, prepared, update.row_chunks(prepared), None)
         print(f"batch {len(cs)}: J_c - d = {cs[-1]:.2f}", flush=True)
     collector.shutdown()
     c = float(np.mean(cs))
     masks = subspace_masks(loss)
     rows = []
     for (mode, lam), (gs, bs) in grads.items():
-        for damping in (loss.damping, 1.0, 10.0):
+        for damping in (update.damping, 1.0, 10.0):
             rows.append({"advantage": mode, "gae_lambda": lam, "damping": damping, "subspace": "all",
-                         **_snr(gs, bs, lambda v, d=damping: fvp0(v) + d * v, loss.cg_iters)})
+                         **_snr(gs, bs, lambda v, d=damping: fvp0(v) + d * v, update.cg_iters)})
             print(json.dumps(rows[-1]), flush=True)
         for name, m in masks.items():  # g, b and H restricted to a block of layers
-            rows.append({"advantage": mode, "gae_lambda": lam, "damping": loss.damping, "subspace": name,
+            rows.append({"advantage": mode, "gae_lambda": lam, "damping": update.damping, "subspace": name,
                          "parameters": int(m.sum()),
                          **_snr([m * g for g in gs], [m * b for b in bs],
-                                lambda v, m=m: m * fvp0(m * v) + loss.damping * v, loss.cg_iters)})
+                                lambda v, m=m: m * fvp0(m * v) + update.damping * v, update.cg_iters)})
             print(json.dumps(rows[-1]), flush=True)
     summary = {"run": str(run), "batches": len(cs), "stride": args.stride, "num_envs": cfg.num_envs,
                "c": c, "c_per_batch": cs,
-               "recovery_threshold": c * c / (2 * loss.max_kl), "rows": rows}
+               "recovery_threshold": c * c / (2 * update.max_kl), "rows": rows}
     suffix = f"_envs{args.num_envs}" if args.num_envs is not None else ""
     target = OUT_DIR / f"snr_{run.name}{suffix}.json"
     target.write_text(json.dumps(summary, indent=1) + "\n")

@@ -43,7 +43,7 @@ def main() -> None:
     from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
-    cfg, env, loss, expert = load_run(run, 12345)
+    cfg, env, loss, update, expert = load_run(run, 12345)
     from torchrl.collectors import Collector
     collector = Collector(env, loss.actor_network, frames_per_batch=cfg.algo.frames_per_batch,
                           total_frames=cfg.algo.frames_per_batch * args.batches,
@@ -65,7 +65,7 @@ def main() -> None:
             row["by_steps_to_end"][f"[{lo},{hi})"] = {
                 "samples": int(m.sum()), "mean_Ac": float(c_cen[m].mean()) if m.any() else None,
                 "share_of_sum_A_Ac": float((a_std * c_cen)[m].sum() / (a_std * c_cen).sum())}
-        out = loss.update(batch)
+        out = update.step(batch)
         row.update({k: float(out[k]) for k in ("cpo_case", "episode_cost", "q", "r", "s", "nu", "lambda",
                                                 "predicted_cost_change", "cost_surrogate_change")
                     if k in out.keys()})

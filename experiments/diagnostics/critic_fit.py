@@ -10,7 +10,7 @@ Eq. (11) targets come from `CPOLoss.compute_advantages` with the run's critics. 
 * ``as trained``: the run's critics, explained variance ``1 - Var(target - V) / Var(target)``
   on the held-out batches;
 * one row per recipe ``(L-BFGS iterations, batches fitted on)``: a copy of the run's critic
-  (a warm start, as in training) fitted by `CPOLoss._fit_critic` on the first ``k`` batches
+  (a warm start, as in training) fitted by `CPOUpdate.fit_critic` on the first ``k`` batches
   pooled, with its EV on those batches (``ev_fit``) and on the held-out ones (``ev_held_out``).
   ``(20, 1)`` is what one training update does.
 """
@@ -43,7 +43,7 @@ def main() -> None:
     from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
-    cfg, env, loss, _ = load_run(run, 4242)
+    cfg, env, loss, update, _ = load_run(run, 4242)
     import torch
     from torchrl.collectors import Collector
 
@@ -68,8 +68,8 @@ def main() -> None:
                 continue
             fitted = copy.deepcopy(critic)
             data = torch.cat(fit_pool[:k], 0)
-            loss.critic_iters = iters
-            loss._fit_critic(fitted, vkey, data.get(tkey), data)
+            update.critic_iters = iters
+            update.fit_critic(fitted, vkey, data.get(tkey), data)
             with torch.no_grad():
                 rows.append({
                     "critic": name, "recipe": f"({iters}, {k})", "iters": iters, "batches": k,

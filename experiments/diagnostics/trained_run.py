@@ -18,8 +18,8 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
         num_envs: parallel maps per batch instead of the run's.
 
     Returns:
-        ``(cfg, env, loss, expert)`` as `connav_rl.train.build` makes them, with the trained
-        weights loaded into ``loss``; ``expert`` is None for plain CPO.
+        ``(cfg, env, loss, update, expert)`` as `connav_rl.train.build` makes them, with the
+        trained weights loaded into ``loss``; ``expert`` is None for plain CPO.
     """
     from connav_rl import runlog
 
@@ -35,6 +35,6 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
     if num_envs is not None:
         cfg.num_envs = num_envs
     runlog.setup_process(1, cfg.seed + seed_offset)
-    env, loss, expert = build(cfg)
+    env, loss, update, expert = build(cfg)
     loss.load_state_dict(runlog.load_checkpoint(run / "checkpoint.pt")["loss"])
-    return cfg, env, loss, expert
+    return cfg, env, loss, update, expert

@@ -1,11 +1,15 @@
-"""`CPOLoss` on small stand-in networks: advantages and targets by hand, episode statistics,
-the BC term, gradient isolation, the measured KL of a real update, exact restoration on a
-rejected step, multi-robot layouts, and a constrained bandit where CPO keeps the cost
-within the limit and TRPO does not.
+"""`CPOLoss` and its `CPOUpdate` on small stand-in networks: advantages and targets by hand,
+episode statistics, the BC term, gradient isolation, the measured KL of a real update, exact
+restoration on a rejected step, multi-robot layouts, and a constrained bandit where CPO keeps
+the cost within the limit and TRPO does not.
+
+The losses here use Table II's lambda_e = 0.1 and Algorithm 1's one-step TD advantages
+unless a test says otherwise (`make_loss`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -20,8 +24,10 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 
-from connav_rl.objectives import CONNAV_KEYS, CPOCase, CPOLoss
-from connav_rl.objectives import cpo as cpo_module
+from connav_rl.objectives import CONNAV_KEYS, CPOCase, CPOLoss, CPOUpdate, CPOUpdateConfig
+from connav_rl.objectives import cpo_update as update_module
+
+UPDATE_FIELDS = {f.name for f in dataclasses.fields(CPOUpdateConfig)}
 
 OBS, ACT = 5, 2
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -95,9 +101,17 @@ def make_batch(actor, b=4, t=32, n_agents=None, seed=0, obs_dim=OBS, act_dim=ACT
 
 
 def make_loss(actor=None, **kwargs):
+    """A `CPOLoss` with lambda_e = 0.1 and one-step TD advantages unless ``kwargs`` say otherwise."""
     actor = actor or make_actor()
+    kwargs = {"lambda_e": 0.1, "advantage": "td0", **kwargs}
     return CPOLoss(actor, make_critic("state_value", seed=1), make_critic("cost_value", seed=2),
                    **kwargs)
+
+
+def make_update(actor=None, **kwargs):
+    """A `CPOUpdate` of `make_loss`; ``kwargs`` go to the update's config or to the loss."""
+    step = {k: kwargs.pop(k) for k in list(kwargs) if k in UPDATE_FIELDS}
+    return CPOUpdate(make_loss(actor, **kwargs), **step)
 
 
 def actor_state(loss):
@@ -110,6 +124,55 @@ def normal_params(actor, td):
     return dist.base_dist.loc, dist.base_dist.scale
 
 
+# ---------------------------------------------------------------- settings
+
+
+def test_settings_have_one_source_the_algo_config_is_the_two_component_configs():
+    from connav_rl.configs import AlgoConfig
+    from connav_rl.objectives import CPOLossConfig
+
+    loss_fields = [f.name for f in dataclasses.fields(CPOLossConfig)]
+    own = {f.name for f in dataclasses.fields(AlgoConfig)} - set(loss_fields) - UPDATE_FIELDS
+    assert own == {"name", "frames_per_batch"}
+    assert not set(loss_fields) & UPDATE_FIELDS
+    # from_config copies every field: a config whose every value differs from the defaults
+    algo = AlgoConfig(lambda_e=0.3, constrained=False, cost_limit=0.2, gamma=0.9, gamma_c=0.95,
+                      advantage="td0", gae_lambda=0.5, cost_gae_lambda=0.25, normalize_advantage=False,
+                      center_cost_advantage=False, cost_units="episode", cost_terminal="end",
+                      lagrangian_lr=0.5, max_kl=0.02, damping=0.2, cg_iters=4, backtrack_coeff=0.5,
+                      max_backtracks=3, fvp_subsample=2, fisher="autograd", chunk_size=64,
+                      debias_dual=False, critic_lr=0.2, critic_iters=3, critic_history=4,
+                      critic_line_search=None)
+    defaults = AlgoConfig()
+    assert all(getattr(algo, f.name) != getattr(defaults, f.name) for f in dataclasses.fields(AlgoConfig)
+               if f.name not in own)
+    actor = make_actor()
+    loss = CPOLoss.from_config(actor, make_critic("state_value"), make_critic("cost_value"), algo)
+    update = CPOUpdate.from_config(loss, algo)
+    for name in loss_fields:
+        assert getattr(loss, name) == getattr(loss.config, name) == getattr(algo, name), name
+    for name in UPDATE_FIELDS:
+        assert getattr(update, name) == getattr(update.config, name) == getattr(algo, name), name
+
+
+def test_bad_settings_are_named_and_change_nothing():
+    loss = make_loss()
+    with pytest.raises(TypeError, match="max_kl"):
+        make_loss(max_kl=0.01)  # a step setting is not a loss setting
+    with pytest.raises(TypeError, match="lambda_e"):
+        CPOUpdate(loss, lambda_e=0.1)
+    before = loss.config
+    with pytest.raises(ValueError, match="^gamma must be in"):
+        loss.gamma = 1.5
+    assert loss.config is before and loss.gamma == 0.99
+    loss.gamma = 0.5  # a valid write changes the one record
+    assert loss.config.gamma == 0.5
+    update = CPOUpdate(loss)
+    with pytest.raises(ValueError, match="^max_kl must be > 0"):
+        update.max_kl = -1.0
+    assert update.config.max_kl == 0.01
+
+
 # ---------------------------------------------------------------- advantages / targets / J_c
 
 
@@ -118,7 +181,7 @@ def test_one_step_td_advantages_and_discounted_return_targets_by_hand():
     actor = make_actor()
     loss = CPOLoss(actor, constant_critic(v0, "state_value"),
                    constant_critic(w0, "cost_value"), gamma=gamma, gamma_c=gamma_c,
-                   cost_terminal="end")
+                   cost_terminal="end", advantage="td0")
     r = torch.tensor([1.0, 2.0, 3.0, 4.0])
     c = torch.tensor([1.0, 0.0, 1.0, 1.0])
     done = torch.tensor([False, True, False, True])  # t=1 terminated, t=3 truncated
@@ -234,13 +297,13 @@ def test_lagrangian_update_raises_the_multiplier_and_steps_on_the_penalised_adva
     manual = batch.clone()
     manual["advantage"] = penalized_advantage_reference(
         (adv - adv.mean()) / (adv.std() + 1e-8), batch["cost_advantage"], kappa)
-    out = lag.update(batch, fit_critics=False)
+    out = CPOUpdate(lag).step(batch, fit_critics=False)
     assert float(out["lagrange_multiplier"]) == pytest.approx(kappa)
     assert float(lag.state_dict()["lagrange_multiplier"]) == pytest.approx(kappa)
     assert int(out["cpo_case"]) == CPOCase.TRPO and bool(out["step_accepted"])
     # the same TRPO update on the hand-made advantages lands on the same parameters
     ref.compute_advantages = lambda td: td  # keep them
-    ref.update(manual, fit_critics=False)
+    CPOUpdate(ref).step(manual, fit_critics=False)
     moved = False
     for p_lag, p_ref, p0 in zip(lag.actor_network.parameters(), ref.actor_network.parameters(),
                                 make_actor().parameters(), strict=True):
@@ -364,10 +427,10 @@ def test_gradient_isolation():
 def test_real_update_keeps_the_measured_kl_within_eta(kwargs):
     kwargs = dict(kwargs)
     actor = make_si_actor() if kwargs.pop("actor", None) == "si" else make_actor()
-    loss = make_loss(actor, max_kl=0.01, **kwargs)
+    update = make_update(actor, max_kl=0.01, **kwargs)
     td = make_batch(actor, b=8, t=64)
     loc0, scale0 = normal_params(actor, td)
-    out = loss.update(td)
+    out = update.step(td)
     loc1, scale1 = normal_params(actor, td)
     kl = torch.distributions.kl_divergence(torch.distributions.Normal(loc0, scale0),
                                            torch.distributions.Normal(loc1, scale1))
@@ -387,21 +450,21 @@ def test_chunked_update_equals_the_one_chunk_update():
     import copy
 
     actor = make_actor()
-    base = make_loss(actor, lambda_e=0.2, fvp_subsample=2)
+    base = make_update(actor, lambda_e=0.2, fvp_subsample=2)
     td = make_batch(actor)
     results, states = [], []
     for chunk_size in (None, 24):  # 24 samples: chunks of 24 rows, uneven last chunk
-        loss = copy.deepcopy(base)
-        loss.chunk_size = chunk_size
-        results.append(loss.update(td.clone(), fit_critics=False))
-        states.append([p.detach().clone() for p in loss.actor_network.parameters()])
+        update = copy.deepcopy(base)
+        update.config.chunk_size = chunk_size
+        results.append(update.step(td.clone(), fit_critics=False))
+        states.append([p.detach().clone() for p in update.loss.actor_network.parameters()])
     for key in ("loss_objective", "loss_bc", "loss_cost", "lambda", "nu", "kl", "step_fraction",
                 "entropy"):
         torch.testing.assert_close(results[0][key], results[1][key], rtol=1e-4, atol=1e-6)
     for p, q in zip(*states):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
     # and update's pre-step terms are forward's
-    out = copy.deepcopy(base)(td.clone())
+    out = copy.deepcopy(base.loss)(td.clone())
     for key in ("loss_objective", "loss_bc", "loss_cost", "bc_mse", "entropy"):
         torch.testing.assert_close(out[key].detach(), results[0][key], rtol=1e-4, atol=1e-6)
 
@@ -415,13 +478,13 @@ def test_debiased_dual_on_a_batch_of_two_identical_halves_is_the_plain_update():
     actor = make_actor()
     one = make_batch(actor, b=2, t=48)
     twin = torch.cat([one, one.clone()], 0)  # [4, 48]: envs 2, 3 repeat envs 0, 1
-    base = make_loss(actor, lambda_e=0.2, chunk_size=48, debias_dual=False)
+    base = make_update(actor, lambda_e=0.2, chunk_size=48, debias_dual=False)
     outs, states = [], []
     for debias in (False, True):
-        loss = copy.deepcopy(base)
-        loss.debias_dual = debias
-        outs.append(loss.update(twin.clone(), fit_critics=False))
-        states.append([p.detach().clone() for p in loss.actor_network.parameters()])
+        update = copy.deepcopy(base)
+        update.config.debias_dual = debias
+        outs.append(update.step(twin.clone(), fit_critics=False))
+        states.append([p.detach().clone() for p in update.loss.actor_network.parameters()])
     for key in ("q", "r", "s", "lambda", "nu", "kl", "cpo_case", "step_fraction"):
         torch.testing.assert_close(outs[0][key], outs[1][key], rtol=1e-4, atol=1e-7)
     torch.testing.assert_close(outs[1]["r_dual"], outs[1]["r"], rtol=1e-4, atol=1e-7)
@@ -429,9 +492,9 @@ def test_debiased_dual_on_a_batch_of_two_identical_halves_is_the_plain_update():
     for p, q in zip(*states):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
     generic = make_batch(actor, b=4, t=48)
-    out = copy.deepcopy(base)
-    out.debias_dual = True
-    res = out.update(generic.clone(), fit_critics=False)
+    update = copy.deepcopy(base)
+    update.config.debias_dual = True
+    res = update.step(generic.clone(), fit_critics=False)
     # independent halves: no same-sample term, so s~ is far below the one-batch s
     assert float(res["s_dual"]) < 0.5 * float(res["s"])
 
@@ -441,16 +504,16 @@ def test_rejected_step_restores_the_actor_bit_for_bit_and_critic_fits_touch_only
     actor = make_actor()
     loss = make_loss(actor)
     td = make_batch(actor)
-    real_step = cpo_module.cpo_step
+    real_step = update_module.cpo_step
 
     def huge_step(*args, **kwargs):
         x, case, info = real_step(*args, **kwargs)
         return 1e4 * x, case, info  # far outside the trust region at every backtrack
 
-    monkeypatch.setattr(cpo_module, "cpo_step", huge_step)
+    monkeypatch.setattr(update_module, "cpo_step", huge_step)
     before = actor_state(loss)
     critics = [p.detach().clone() for p in loss.critic_network.parameters()]
-    out = loss.update(td)
+    out = CPOUpdate(loss).step(td)
     assert not bool(out["step_accepted"]) and float(out["kl"]) == 0.0
     for p, q in zip(loss.actor_network.parameters(), before):
         assert torch.equal(p.detach().view(torch.int32), q.view(torch.int32))
@@ -464,7 +527,7 @@ def test_bc_only_update_moves_the_mean_towards_the_expert():
     td["next", "reward"].zero_()  # no RL signal: g is the BC gradient alone
     loss.critic_network = constant_critic(0.0, "state_value")
     bc0 = float(loss(td.clone())["bc_mse"])
-    loss.update(td, fit_critics=False)
+    CPOUpdate(loss).step(td, fit_critics=False)
     assert float(loss(td.clone())["bc_mse"]) < bc0
 
 
@@ -473,7 +536,7 @@ def test_multi_robot_layout_sums_robot_ratios_in_the_cost_surrogate():
     actor = make_actor(group="agents")
     loss = CPOLoss(actor, make_critic("state_value", group="agents"),
                    make_critic("cost_value", group="agents", seed=2),
-                   center_cost_advantage=False, cost_units="episode")
+                   center_cost_advantage=False, cost_units="episode", lambda_e=0.1, advantage="td0")
     loss.set_keys(**{k: v for k, v in CONNAV_KEYS.items() if k != "episode_step"})
     td = make_batch(actor, n_agents=n)
     out = loss(td.clone())
@@ -484,18 +547,18 @@ def test_multi_robot_layout_sums_robot_ratios_in_the_cost_surrogate():
     expected = (stats.weights.unsqueeze(-2) * td["agents", "cost_advantage"]).sum()
     torch.testing.assert_close(out["loss_cost"].detach(), expected / stats.normaliser)
     # per step: C = sum_{t, i} A_c{t,i} / T, the robots summed, the team steps averaged
-    loss.cost_units = "step"
+    loss.config.cost_units = "step"
     out = loss(td.clone())
     torch.testing.assert_close(out["loss_cost"].detach(),
                                td["agents", "cost_advantage"].sum() / (4 * 32))
-    res = loss.update(td)
+    res = CPOUpdate(loss).step(td)
     assert bool(res["step_accepted"]) and float(res["kl"]) <= 0.01
 
 
 def test_tanh_normal_actor_plugs_in():
     actor = make_actor(dist=TanhNormal)
-    loss = make_loss(actor, lambda_e=0.0)
-    out = loss.update(make_batch(actor))
+    update = make_update(actor, lambda_e=0.0)
+    out = update.step(make_batch(actor))
     assert 0.0 < float(out["kl"]) <= 0.01
 
 
@@ -509,14 +572,14 @@ def test_auto_fisher_picks_the_product_that_fits_the_policy():
              (make_actor(dist=TanhNormal), "autograd"),
              (make_si_actor(extra=nn.LayerNorm(16)), "analytic")]
     for actor, expected in cases:
-        loss = make_loss(actor, lambda_e=0.0)
-        loss.update(make_batch(actor), fit_critics=False)
-        assert loss.last_fisher == expected
+        update = make_update(actor, lambda_e=0.0)
+        update.step(make_batch(actor), fit_critics=False)
+        assert update.last_fisher == expected
     with pytest.raises(UnsupportedPolicy):
         actor = make_actor()
-        make_loss(actor, fisher="layerwise").update(make_batch(actor), fit_critics=False)
+        make_update(actor, fisher="layerwise").step(make_batch(actor), fit_critics=False)
     with pytest.raises(ValueError, match="fisher"):
-        make_loss(fisher="exact")
+        make_update(fisher="exact")
 
 
 @pytest.mark.parametrize("k", [1, 3])
@@ -524,10 +587,10 @@ def test_every_fisher_product_gives_the_same_step_on_every_kth_timestep(monkeypa
     import copy
 
     actor = make_si_actor()
-    base = make_loss(actor, lambda_e=0.2, fvp_subsample=k, chunk_size=40)
+    base = make_update(actor, lambda_e=0.2, fvp_subsample=k, chunk_size=40)
     td = make_batch(actor, b=4, t=30)
     captured = {}
-    real_step = cpo_module.cpo_step
+    real_step = update_module.cpo_step
 
     def spy(g, b, c, fvp, max_kl, **kwargs):  # at theta_old, before the line search
         captured["hv"] = fvp(v)
@@ -535,7 +598,7 @@ def test_every_fisher_product_gives_the_same_step_on_every_kth_timestep(monkeypa
         captured["x"] = out[0]
         return out
 
-    monkeypatch.setattr(cpo_module, "cpo_step", spy)
+    monkeypatch.setattr(update_module, "cpo_step", spy)
     # the truth: the KL Hessian by double backward on rows 0, k, 2k, ... of the flat batch
     rows = td.reshape(-1)[::k]
     dist = actor.get_dist(rows.clone())
@@ -549,21 +612,21 @@ def test_every_fisher_product_gives_the_same_step_on_every_kth_timestep(monkeypa
     truth = torch.cat([h.reshape(-1) for h in torch.autograd.grad(grad @ v, params)])
     steps, states = {}, {}
     for fisher in ("layerwise", "analytic", "autograd"):
-        loss = copy.deepcopy(base)
-        loss.fisher = fisher
-        loss.update(td.clone(), fit_critics=False)
-        assert loss.last_fisher == fisher
+        update = copy.deepcopy(base)
+        update.config.fisher = fisher
+        update.step(td.clone(), fit_critics=False)
+        assert update.last_fisher == fisher
         torch.testing.assert_close(captured["hv"], truth, rtol=1e-4, atol=1e-6)
         steps[fisher] = captured["x"]
-        states[fisher] = [p.detach().clone() for p in loss.actor_network.parameters()]
+        states[fisher] = [p.detach().clone() for p in update.loss.actor_network.parameters()]
     for fisher in ("analytic", "autograd"):
         torch.testing.assert_close(steps[fisher], steps["layerwise"], rtol=1e-4, atol=1e-6)
         for p, q in zip(states[fisher], states["layerwise"]):
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
     if k > 1:  # the subsample is really used: the full-batch Fisher differs
         full = copy.deepcopy(base)
-        full.fvp_subsample = 1
-        full.update(td.clone(), fit_critics=False)
+        full.config.fvp_subsample = 1
+        full.step(td.clone(), fit_critics=False)
         assert not torch.allclose(captured["hv"], truth, rtol=1e-3, atol=1e-5)
 
 
@@ -608,28 +671,29 @@ def _train_bandit(constrained, iters=25):
     actor = _bandit_actor()
     critic = ValueOperator(nn.Linear(1, 1), in_keys=["observation"], out_keys=["state_value"])
     cost_critic = ValueOperator(nn.Linear(1, 1), in_keys=["observation"], out_keys=["cost_value"])
-    loss = CPOLoss(actor, critic, cost_critic, lambda_e=0.0, constrained=constrained,
-                   max_kl=0.01, cost_limit=0.1, critic_iters=5)
+    loss = CPOLoss(actor, critic, cost_critic, lambda_e=0.0, constrained=constrained, cost_limit=0.1,
+                   advantage="td0")
+    update = CPOUpdate(loss, max_kl=0.01, critic_iters=5)
     for _ in range(iters):
-        loss.update(_bandit_batch(actor))
+        update.step(_bandit_batch(actor))
     return _cost_rate(actor)
 
 
 def test_fisher_product_is_taken_undamped_at_the_old_parameters_and_damped_once(monkeypatch):
     actor = _bandit_actor()
     loss = CPOLoss(actor, constant_critic(0.0, "state_value", obs_dim=1),
-                   constant_critic(0.0, "cost_value", obs_dim=1), lambda_e=0.0, damping=0.25)
+                   constant_critic(0.0, "cost_value", obs_dim=1), lambda_e=0.0, advantage="td0")
     captured = {}
-    real_step = cpo_module.cpo_step
+    real_step = update_module.cpo_step
 
     def spy(g, b, c, fvp, max_kl, **kwargs):
         captured.update(kwargs, fvp=fvp)
         return real_step(g, b, c, fvp, max_kl, **kwargs)
 
-    monkeypatch.setattr(cpo_module, "cpo_step", spy)
+    monkeypatch.setattr(update_module, "cpo_step", spy)
     log_std = loss.actor_network.module[0].module[1].state_independent_scale
     sigma = float(log_std.detach().exp())  # at theta_old, before the step
-    loss.update(_bandit_batch(actor, n=400), fit_critics=False)
+    CPOUpdate(loss, damping=0.25).step(_bandit_batch(actor, n=400), fit_critics=False)
     assert captured["damping"] == 0.25
     # params: [weight, bias, log_std]; obs = 0 so the weight has zero Fisher information
     e = torch.eye(3)

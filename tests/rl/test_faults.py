@@ -64,10 +64,10 @@ def _install(point: str, n: int, marker: Path, scores: list[float]) -> None:
     """Wrap the trainer's functions: kill the process at the `n`-th `point`; fix validation scores."""
     from connav_rl import train
     from connav_rl.envs import ConnavEnv
-    from connav_rl.objectives.cpo import CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
 
     count: collections.Counter = collections.Counter()
-    real_update, real_step, real_fit = CPOLoss.update, ConnavEnv._step, torch.optim.LBFGS.step
+    real_update, real_step, real_fit = CPOUpdate.step, ConnavEnv._step, torch.optim.LBFGS.step
     real_append, real_save, real_checkpoint = runlog.append_line, torch.save, runlog.save_checkpoint
     real_validate = train.validate
 
@@ -126,7 +126,7 @@ def _install(point: str, n: int, marker: Path, scores: list[float]) -> None:
             metrics[train.SELECT_BY] = scores[count["validate"] - 1]
         return metrics
 
-    CPOLoss.update, ConnavEnv._step, torch.optim.LBFGS.step = update, step, fit
+    CPOUpdate.step, ConnavEnv._step, torch.optim.LBFGS.step = update, step, fit
     runlog.append_line, torch.save, runlog.save_checkpoint, train.validate = (
         append_line, save, save_checkpoint, validate)
 

@@ -346,17 +346,18 @@ def test_lbfgs_fit_explains_large_offset_returns(one_torch_thread):
     """Returns of mean 60 and std 20 (the scale of real connav returns): the critic must fit
     them, not collapse to a constant (what the unnormalised fit did)."""
     from connav_rl.objectives.cpo import CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
 
     torch.manual_seed(0)
     cfg = EnvConfig(n_robots=3)
     critic = make_critic(cfg, "state_value")
-    loss = CPOLoss(make_actor(cfg), critic, constrained=False, lambda_e=0.0)
+    update = CPOUpdate(CPOLoss(make_actor(cfg), critic, constrained=False, lambda_e=0.0))
     obs = torch.rand(512, 3, cfg.obs_dim)
     goal = obs[..., obs_layout(3)["goal"]]
     target = (60 + 20 * torch.tanh(3 * (goal[..., :1] - 0.5)) + 10 * goal[..., 1:]).detach()
     td = TensorDict({OBS_KEY: obs}, batch_size=[512])
     for _ in range(8):  # eight updates' fits of 20 iterations each
-        loss._fit_critic(critic, STATE_VALUE_KEY, target, td)
+        update.fit_critic(critic, STATE_VALUE_KEY, target, td)
     with torch.no_grad():
         value = critic(td.copy()).get(STATE_VALUE_KEY)
     explained = 1 - float((target - value).var() / target.var())

@@ -647,12 +647,12 @@ def test_bad_constraint_options_are_named(override, message):
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false")
-    _, loss, _ = train_module.build(cfg)
-    assert (loss.cost_units, loss.cost_terminal, loss.debias_dual) == ("episode", "end", False)
+    _, loss, update, _ = train_module.build(cfg)
+    assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("episode", "end", False)
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=128")
-    _, loss, _ = train_module.build(cfg)
-    assert (loss.cost_units, loss.cost_terminal, loss.debias_dual) == ("step", "continue", True)
+    _, loss, update, _ = train_module.build(cfg)
+    assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("step", "continue", True)
     row = train_module.run(cfg, tmp_path / "run")
     assert row["frames"] == 128 and 0.0 <= row["train/J_c"] <= 1.0  # per step: a fraction
     for key in ("train/r_dual", "train/s_dual", "train/action_speed", "train/expert_speed",
@@ -665,20 +665,20 @@ def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tm
 def test_scripted_teacher_labels_the_batch_with_the_go_to_goal_controller(tmp_path, monkeypatch):
     from connav_env.controllers import go_to_goal
     from connav_rl.expert import ScriptedTeacher
-    from connav_rl.objectives.cpo import CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
 
     cfg = _compose("algo=trpo_bc", "expert=scripted", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=64")
-    env, _, teacher = train_module.build(cfg)
+    env, _, _, teacher = train_module.build(cfg)
     assert isinstance(teacher, ScriptedTeacher)
     seen = []
-    real_update = CPOLoss.update
+    real_step = CPOUpdate.step
 
     def spy(self, batch, *args, **kwargs):
         seen.append(batch.clone())
-        return real_update(self, batch, *args, **kwargs)
+        return real_step(self, batch, *args, **kwargs)
 
-    monkeypatch.setattr(CPOLoss, "update", spy)
+    monkeypatch.setattr(CPOUpdate, "step", spy)
     train_module.run(cfg, tmp_path / "run")
     (batch,) = seen
     obs = batch.get(("agents", "observation")).numpy()

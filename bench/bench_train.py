@@ -17,7 +17,8 @@ Prints a table and writes JSON (default ``bench/results_train.json``): per team 
 median seconds of each phase per batch, timesteps per second (one batch over the median
 wall time between consecutive updates; with ``collect_ahead`` the collection runs during
 the critic fits, so the phases add up to more than that) and the projected wall time of a
-2M-timestep run (validations not included: about 1.4 s per 50k timesteps).
+2M-timestep run (validations not included; their cost: docs/DECISIONS.md, "Notes moved
+from the code").
 """
 
 from __future__ import annotations

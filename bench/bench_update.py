@@ -10,7 +10,8 @@ targets, g and b (and their halves), the KL Fisher-vector product, three CG solv
 ``cg_iters`` products in lockstep, the CPO step, the backtracking line search and both
 L-BFGS critic fits. The data are synthetic
 (random observations, rewards and costs); only their shapes matter for the time, except
-for the number of line-search backtracks (2 on this batch).
+for the number of line-search backtracks (the JSON's ``line_search_evaluations``: the step
+sizes tried, median over the runs).
 
 Threads: `connav_rl.runlog.set_threads` is called first (numba's OpenMP layer and torch
 share libgomp, see there). Other processes share a small machine, so compare medians

@@ -28,15 +28,15 @@ class EnvConfig:
         dt: control period in seconds (paper: 10 Hz).
         comm_range: R_c in metres; robots i, j are linked when ||p_i - p_j|| <= R_c (paper: 1.2).
         n_beams: lidar beams over 360 degrees, beam k at angle 2 pi k / n_beams (paper: 90).
-        lidar_range: lidar maximum range in metres (our choice: 4.0).
-        goal_radius: target-zone radius R_g in metres (our choice: 1.0; 0.8 in the first
-            release, see the README's "Choices where the paper is silent"). A team of N
-            needs N R_r^2 < R_g^2 (`connav_env.maps.check_team_fits`).
+        lidar_range: lidar maximum range in metres (not in the paper: 4.0).
+        goal_radius: target-zone radius R_g in metres (not in the paper: 1.0; see the
+            README's "Choices where the paper is silent"). A team of N needs
+            N R_r^2 < R_g^2 (`connav_env.maps.check_team_fits`).
         r_goal: reward to every robot when the whole team is in the zone (paper: 100).
         r_collision: reward of a robot that collides (paper: -100).
         w_goal: weight of the progress reward w_g (paper: 10).
-        max_cycles: steps before truncation (our choice: 300, i.e. 30 s).
-        arena_size: side of the square walled arena in metres (our choice: 8.0).
+        max_cycles: steps before truncation (not in the paper: 300, i.e. 30 s).
+        arena_size: side of the square walled arena in metres (not in the paper: 8.0).
         min_obstacles: fewest obstacles in a generated map.
         max_obstacles: most obstacles in a generated map.
         min_obstacle_size: smallest obstacle size (circle diameter / polygon extent) in metres.

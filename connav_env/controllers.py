@@ -31,14 +31,8 @@ The ``scripted`` baseline of the evaluation; it drives the demo. Each robot:
    in on each other thus never close more than ``2 * brake`` of their gap in a step.
 
 It ignores o_v. It does not plan: it can get stuck in dead ends and does not guarantee
-connectivity. On the 100 test maps
-(``connav_env.evaluation.evaluate(lambda o: go_to_goal(o, cfg), n_robots=N)``) it
-reached success / connectivity rates of 1.00 / 1.00 for N = 1, 0.96 / 0.87 for N = 4
-and 0.96 / 0.90 for N = 6 when written (with R_g = 0.8 m), without a collision; with
-R_g = 1.0 m, ``make results`` gives 0.98 / 0.91 for N = 4
-(``results/eval/reference/scripted_n4.json``). For N >= 8 it mostly times
-out with one or two robots left outside the zone, as the robots must then pack into
-R_g - R_r almost touching.
+connectivity. Its scores on the test maps: ``results/eval/reference/scripted_n{3,4,5}.json``
+(``make results``) and docs/DECISIONS.md, "Notes moved from the code".
 
 `lambda2_controller`
 --------------------
@@ -82,12 +76,9 @@ formations) the gradient is not unique and each robot uses the eigenvector numpy
 Once the graph is split the gradient is 0 (no link spans the cut), so the controller
 maintains connectivity and does not restore it. Its gains (``gain = 0.1``,
 ``epsilon = 0.4``) were chosen on the validation maps
-(``experiments/diagnostics/lambda2_gains.py``), never on the test maps. On the 100 test maps
-(``python -m connav_rl.evaluate checkpoint=lambda2 n_robots=N``,
-``results/eval/reference/lambda2_n{3,4,5}.json``) it kept the team connected in every
-episode for N = 3, 4 and 5, with success rates 0.97 / 0.94 / 0.93 and no collision; the
-failures are timeouts (a dead end for the reactive navigation, or a team held together
-behind an obstacle that it only passed by splitting up).
+(``experiments/diagnostics/lambda2_gains.py``), never on the test maps. Its scores on the
+test maps: ``results/eval/reference/lambda2_n{3,4,5}.json`` and docs/DECISIONS.md, "Notes
+moved from the code".
 """
 
 from __future__ import annotations

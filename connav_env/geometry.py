@@ -75,7 +75,8 @@ def approx_atan2(y, x):
 
     The lidar only uses it to pick candidate beams, with a slack wider than the error, and
     decides every hit with the exact intersection test, so the approximation never changes
-    a reading; it is about 3x cheaper than ``math.atan2``.
+    a reading; it is used because it is cheaper than ``math.atan2`` (docs/DECISIONS.md,
+    "Notes moved from the code").
 
     Args:
         y: vector y.

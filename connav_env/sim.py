@@ -455,12 +455,11 @@ def _run_parallel(env_ids, move, actions, pos, vel, t, map_id, segments, n_segme
 class _DriverChoice:
     """Runs the faster of the serial and ``prange`` drivers, by measured time per step.
 
-    On a small machine shared with other busy processes, the spinning OpenMP barrier of
-    the ``prange`` driver can make it several times slower than the serial one (measured
-    on 2 cores with one taken: 65k against 350k robot-steps/s at B = 256), while on idle
-    cores it is about twice as fast. Both drivers give bitwise the same results, so the
-    simulator times them, keeps the faster one and re-times the other every `PROBE_EVERY`
-    steps. A driver's first call (compilation) is not timed.
+    Which driver is faster depends on the load of the machine (the spinning OpenMP barrier
+    of the ``prange`` driver on busy cores; docs/DECISIONS.md, "Notes moved from the
+    code"). Both drivers give bitwise the same results, so the simulator times them, keeps
+    the faster one and re-times the other every `PROBE_EVERY` steps. A driver's first
+    call (compilation) is not timed.
     """
 
     def __init__(self) -> None:
@@ -533,7 +532,8 @@ class Simulator:
         cfg: the physical constants; ``cfg.n_robots`` must equal ``mapset.n_robots``.
         mapset: the maps the envs can be on; held by reference.
         num_envs: B >= 1.
-        parallel: True: always the ``prange`` driver over envs; False: always the serial
+        parallel: True: the ``prange`` driver over envs for every call over at least
+            `PARALLEL_MIN_ENVS` envs (the serial one for fewer); False: always the serial
             one; None (default): ``"auto"`` when ``num_envs >= PARALLEL_MIN_ENVS`` and numba
             has more than one thread (the faster driver by measured step time, see
             `_DriverChoice`; serial whenever ``numba.get_num_threads()`` is 1 at the step),
@@ -604,7 +604,7 @@ class Simulator:
         self._no_flag = np.zeros(0, dtype=bool)
         self.reset(self._all, np.zeros(b, dtype=np.int64))
 
-    # -- helpers --------------------------------------------------------------------------
+    # -- internals ------------------------------------------------------------------------
 
     def _env_ids(self, env_ids) -> np.ndarray:
         if env_ids is None:

@@ -334,13 +334,11 @@ class ValueNet(nn.Module):
     """A value estimate from one robot's observation: V or V_c (paper III-D, value network).
 
     ``V(o) = out_loc + out_scale * mlp(scaled o)``: the tanh MLP works on standardised
-    targets and the two buffers carry the return's scale. Without them a tanh net must
-    reach returns of tens to hundreds with its output weights alone; fitted by L-BFGS at
-    a fixed step (Table II), its hidden units saturated and both critics collapsed to a
-    constant (explained variance 0 on fresh batches, measured 2026-12-12). `renormalize`
-    moves the buffers to a batch's target statistics while keeping every output unchanged
-    (the "preserving outputs" step of Pop-Art, van Hasselt et al. 2016), the way rllab's
-    L-BFGS baselines normalise their outputs.
+    targets and the two buffers carry the return's scale, so that the output weights alone
+    need not reach returns of tens to hundreds (why: docs/DECISIONS.md, "Notes moved from
+    the code"). `renormalize` moves the buffers to a batch's target statistics while
+    keeping every output unchanged (the "preserving outputs" step of Pop-Art, van Hasselt
+    et al. 2016), the way rllab's L-BFGS baselines normalise their outputs.
 
     Args:
         cfg: the environment's constants (N, beams, units).

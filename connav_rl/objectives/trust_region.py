@@ -378,8 +378,8 @@ def cross_fitted_dual(g1: torch.Tensor, g2: torch.Tensor, b2: torch.Tensor,
 
     With ``g_k = g + e_k`` and ``b_k = b + f_k`` the estimates of two independent halves of
     a batch (each scaled to the whole batch), ``b_k.H^-1.b_k`` estimates
-    ``s + tr(H^-1 Cov f_k)``: one batch's noise inflates it (by a factor of 4 to 30 on
-    connav batches of 2048 team steps, ``docs/DECISIONS.md``). Products across the halves have no such term:
+    ``s + tr(H^-1 Cov f_k)``: one batch's noise inflates it (measured in
+    ``docs/DECISIONS.md``, section 3). Products across the halves have no such term:
     ``E[b_1.H^-1.b_2] = s`` and ``E[g_1.H^-1.b_2] = r`` (independence, H fixed).
 
     Args:

@@ -1,7 +1,7 @@
 """Benchmarks of connav: print a table and write JSON (`make bench`).
 
 Each figure is the median over `--repeats` runs on this machine. Not a test: nothing
-here asserts a speed; the README and the closing notes quote these numbers.
+here asserts a speed; the README's "Benchmarks" section quotes these numbers.
 """
 
 from __future__ import annotations

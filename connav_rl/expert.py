@@ -5,7 +5,7 @@ relative goal; no teammates) to a velocity. Because `connav_env.obs_layout` puts
 three parts first for every team size, `expert_view` reads o~ out of the observation of
 any team: the BC term of Eq. (9) works for 3, 4 and 5 robots alike.
 
-Networks (our choice; the paper does not give the expert's architecture): an MLP on the
+Networks (the paper does not give the expert's architecture): an MLP on the
 scaled o~ (`connav_rl.models.ObservationScaler` with N = 1), ReLU, hidden (256, 256), a
 TanhNormal policy head bounded to ``[-v_max, v_max]`` per component with a state-dependent
 scale (TorchRL's `NormalParamExtractor`), and twin Q nets on ``[o~, a]`` for TorchRL's

@@ -5,7 +5,7 @@ start formation from ``(seed, cfg.n_robots)``, so team sizes share the obstacle 
 a seed; every map it returns passes `is_solvable`. `check_team_fits` refuses at once a
 team that no map can hold.
 
-Map parameters (our choices where the paper is silent; ranges come from `EnvConfig`):
+Map parameters (choices where the paper is silent; ranges come from `EnvConfig`):
 
 * obstacles: ``min_obstacles..max_obstacles`` of them, a third circles (diameter ``s``)
   and the rest convex polygons of 3 to 6 vertices inscribed in a disc of diameter ``s``

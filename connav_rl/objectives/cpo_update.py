@@ -207,7 +207,7 @@ class CPOUpdate:
         return cls(loss, CPOUpdateConfig(**{f.name: getattr(cfg, f.name)
                                             for f in dataclasses.fields(CPOUpdateConfig)}))
 
-    # ------------------------------------------------------------------ helpers
+    # ---------------------------------------------------------------- internals
 
     def row_chunks(self, batch: PreparedBatch, stride: int = 1, split: int | None = None) -> list[slice]:
         """Row slices of about ``chunk_size`` samples (every ``stride``-th row only).

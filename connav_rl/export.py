@@ -10,10 +10,11 @@ format version (`connav_env.deploy.PolicySpec.to_metadata`), which the robot run
 
 ``checkpoint`` is what ``python -m connav_rl.evaluate checkpoint=`` takes for a trained
 policy, loaded by the same loader (`connav_rl.policies.load_actor`): a training run
-directory, a ``checkpoint.pt`` or ``policy.pt``, or ``shipped`` (the packaged team policy
-``connav_rl/data/policy_n{N}.pt`` for ``--n-robots N``, default 4). The team size and the
-env constants are the run's (``env_config.json``, ``config.yaml`` or the checkpoint's
-config; for a bare ``policy.pt``, the width of its input); ``--n-robots`` is checked
+directory, a ``checkpoint.pt`` or a policy file (``policy.pt``, ``policy_best.pt``), or
+``shipped[:<algo>]`` (the packaged team policy ``connav_rl/data/policy_<algo>_n{N}.pt`` for
+``--n-robots N``, default 4). The team size and the env constants are the run's (those a
+policy file records; else ``env_config.json``, ``config.yaml`` or the checkpoint's
+config; for a bare state dict, the width of its input); ``--n-robots`` is checked
 against them.
 
 The export is checked before it is written: onnxruntime runs it on random observations

@@ -7,16 +7,19 @@ deterministically with its mean ``a_mean(o)`` (the environment shrinks it to v_m
 
 * a run directory of ``python -m connav_rl.train``: its ``checkpoint.pt`` (always the
   newest weights: it is written at every checkpoint and just before ``policy.pt``), else
-  its ``policy.pt``; ``config.yaml`` gives ``n_robots`` and the env options;
+  its ``policy.pt``;
 * a ``checkpoint.pt`` (the actor is read from its ``loss`` state, the run's options from
-  its ``config``) or a ``policy.pt`` (the actor's state dict; options from a
-  ``config.yaml`` beside it, when there is one);
+  its ``config``);
+* a policy file (`connav_rl.policy_file`: a run's ``policy.pt`` or ``policy_best.pt``):
+  weights, team size, env constants, model sizes and the run's config in one file;
+  nothing beside it is read. A file of the earlier layout, the actor's bare state dict,
+  takes its options from the run's ``config.yaml`` and ``env_config.json`` beside it,
+  when they are there;
 * ``shipped:<algo>`` (``cpo``, ``trpo_bc`` or ``cpo_bc``): the packaged policy of that
-  approach and team size, ``connav_rl/data/policy_<algo>_n{N}.pt`` (a seed-0 run's
-  ``policy_best.pt``), with its provenance in ``policy_<algo>_n{N}.json`` beside it
-  (``algo``, ``seed``, ``command``, and ``config``: the run's resolved config, whose
-  ``n_robots`` and ``env`` section are used like a run directory's); plain ``shipped`` is
-  ``shipped:cpo_bc``, the paper's approach;
+  approach and team size, ``connav_rl/data/policy_<algo>_n{N}.pt``, a policy file (a
+  seed-0 run's ``policy_best.pt``) whose ``provenance`` holds the command that trained
+  it and its ``test_evaluation``; plain ``shipped`` is ``shipped:cpo_bc``, the paper's
+  approach;
 * ``expert``: the shipped single-robot expert pi_E (`connav_rl.expert.load_expert`)
   driving every robot, blind to its teammates;
 * ``scripted``: the go-to-goal controller `connav_env.controllers.go_to_goal`;
@@ -24,19 +27,21 @@ deterministically with its mean ``a_mean(o)`` (the environment shrinks it to v_m
   `connav_env.controllers.lambda2_controller` (its defaults, chosen on the validation maps).
 
 A keyword wins over a file of the same name; write ``./shipped`` for such a path.
-``n_robots`` is checked against the run's (or, for a bare ``policy.pt``, against the
-observation size the weights were built for); a mismatch is a `ConfigError` naming both.
+``n_robots`` is checked against the checkpoint's (or, for a bare state dict without a
+``config.yaml``, against the observation size the weights were built for) when the weights
+are read; a mismatch is a `ConfigError` naming both.
 
 `load_actor` is the one loader of trained weights: it returns the TorchRL actor and the
-`EnvConfig` it was trained with (the run's recorded ``env_config.json``, then its config's
-``env`` options), for `load_policy` here and for `connav_rl.export`.
+`EnvConfig` it was trained with (a policy file's own; else the run's recorded
+``env_config.json``, then its config's ``env`` options), for `load_policy` here and for
+`connav_rl.export`.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -44,11 +49,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from connav_env.config import EnvConfig
+from connav_rl import policy_file
 from connav_rl.configs import ConfigError
 from connav_rl.provenance import portable_path
 
 if TYPE_CHECKING:  # torch is imported only when weights are loaded
     from torchrl.modules import ProbabilisticActor
+
+    from connav_rl.models import ModelConfig
 
 KEYWORDS = ("shipped", "expert", "scripted", "lambda2")
 """Checkpoint names that are not paths (``shipped`` also as ``shipped:<algo>``)."""
@@ -65,7 +73,7 @@ CONTROLLERS = {"scripted": "go_to_goal", "lambda2": "lambda2_controller"}
 DEFAULT_N_ROBOTS = 4
 """Team size when neither the user nor the checkpoint gives one."""
 
-_ENV_FIELDS = frozenset(f.name for f in fields(EnvConfig)) - {"n_robots"}
+_ENV_FIELDS = frozenset(policy_file.ENV_FIELDS)
 """The run config's ``env`` keys that shape the task (physics, episode length); map options are dropped."""
 
 ACTOR_PREFIX = "actor_network."
@@ -182,13 +190,14 @@ class Located:
 
     Attributes:
         checkpoint: the name or path as given.
-        kind: ``run`` (a directory), ``file`` (a ``checkpoint.pt`` or ``policy.pt``, told
-            apart when it is read), ``shipped``, ``expert``, ``scripted`` or ``lambda2``.
+        kind: ``run`` (a directory), ``file`` (a ``checkpoint.pt``, a policy file or a bare
+            state dict, told apart when it is read), ``shipped``, ``expert``, ``scripted``
+            or ``lambda2``.
         file: the weights to read (None for ``scripted`` and ``lambda2``).
-        n_robots: the team size to drive (checked against the run's config when there is one).
-        run_config: the run's resolved config as far as known without reading the weights
-            (``config.yaml`` beside the file, or the shipped JSON's ``config``).
-        meta: the shipped policy's provenance JSON ({} otherwise).
+        n_robots: the team size to drive: the one asked for (None: the checkpoint's, found
+            when the weights are read); for ``shipped``, the one whose file was picked.
+        run_config: the resolved ``config.yaml`` beside the file ({} if none); used only
+            for a bare state dict.
     """
 
     checkpoint: str
@@ -196,16 +205,13 @@ class Located:
     file: Path | None
     n_robots: int | None
     run_config: dict = field(default_factory=dict)
-    meta: dict = field(default_factory=dict)
 
 
 def locate(checkpoint: str, n_robots: int | None = None) -> Located:
-    """Resolve `checkpoint` to a file and check `n_robots` against the run's config, without torch.
+    """Resolve `checkpoint` to a file, without torch (the team size is checked when it is read).
 
     Raises:
-        ConfigError: no such file or directory, no shipped policy for the team size, or a team
-            size that does not match the run's ``config.yaml`` (a bare ``policy.pt`` or a
-            ``checkpoint.pt`` is checked when it is loaded).
+        ConfigError: no such file or directory, or no shipped policy for the team size.
     """
     checkpoint = str(checkpoint)
     if checkpoint in CONTROLLERS or checkpoint == "expert":
@@ -220,11 +226,7 @@ def locate(checkpoint: str, n_robots: int | None = None) -> Located:
             have = f"shipped team sizes: {', '.join(map(str, sizes))}" if sizes else "none is shipped yet"
             raise ConfigError(f"checkpoint={checkpoint}: no shipped {algo} policy for n_robots={n} "
                               f"({path.name} is missing; {have})")
-        meta_path = path.with_suffix(".json")
-        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-        run_config = meta.get("config") or {}
-        resolve_n_robots(n, run_config.get("n_robots"), meta_path.name)
-        return Located(checkpoint, "shipped", path, n, run_config, meta)
+        return Located(checkpoint, "shipped", path, n)
     path = Path(checkpoint).expanduser()
     if path.is_dir():
         found = [path / name for name in ("checkpoint.pt", "policy.pt") if (path / name).is_file()]
@@ -237,10 +239,8 @@ def locate(checkpoint: str, n_robots: int | None = None) -> Located:
     else:
         raise ConfigError(f"checkpoint: no run directory or file at {checkpoint} "
                           f"(or use one of {', '.join(KEYWORDS)})")
-    run_config = _config_beside(file)
-    trained = run_config.get("n_robots")
-    n = None if trained is None and n_robots is None else resolve_n_robots(n_robots, trained, checkpoint)
-    return Located(checkpoint, "run" if path.is_dir() else "file", file, n, run_config)
+    n = None if n_robots is None else int(n_robots)
+    return Located(checkpoint, "run" if path.is_dir() else "file", file, n, _config_beside(file))
 
 
 def load_policy(checkpoint: str | Located, n_robots: int | None = None) -> LoadedPolicy:
@@ -280,12 +280,14 @@ class TrainedActor:
         env_cfg: the `EnvConfig` it was trained with (team size, beams, units, limits).
         env_kwargs: the `EnvConfig` fields taken from the run (as `LoadedPolicy.env_kwargs`).
         info: as `LoadedPolicy.info`.
+        model_cfg: the `connav_rl.models.ModelConfig` the actor was built with.
     """
 
     actor: ProbabilisticActor
     env_cfg: EnvConfig
     env_kwargs: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    model_cfg: ModelConfig | None = None
 
     @property
     def n_robots(self) -> int:
@@ -294,7 +296,7 @@ class TrainedActor:
 
 
 def load_actor(checkpoint: str | Located, n_robots: int | None = None) -> TrainedActor:
-    """Load the trained actor of a run directory, ``checkpoint.pt``, ``policy.pt`` or ``shipped``.
+    """Load the trained actor of a run directory, ``checkpoint.pt``, policy file or ``shipped``.
 
     Args:
         checkpoint: as `load_policy`, but not ``expert``, ``scripted`` or ``lambda2``.
@@ -313,11 +315,11 @@ def load_actor(checkpoint: str | Located, n_robots: int | None = None) -> Traine
         raise ConfigError(f"checkpoint={loc.kind} is not a trained team policy (name a run directory, "
                           f"a checkpoint.pt or policy.pt, or shipped)")
     state = _load_weights(loc.file)
+    if policy_file.is_policy_file(state):
+        return _from_policy_file(state, loc)
     if loc.kind == "shipped":
-        algo = loc.meta.get("algo") or (loc.run_config.get("algo") or {}).get("name")
-        seed = loc.meta.get("seed", loc.run_config.get("seed"))
-        return _build_actor(state, loc.n_robots, loc.run_config, loc.file,
-                            _info("shipped", "shipped", loc.file, algo, seed))
+        raise ConfigError(f"checkpoint={loc.checkpoint}: {loc.file} is not a {policy_file.FORMAT} file "
+                          f"(ship it again with experiments/ship_policies.py)")
     is_checkpoint = isinstance(state.get("loss"), dict)  # else a policy.pt: the actor's state dict
     kind = "run" if loc.kind == "run" else "checkpoint" if is_checkpoint else "policy"
     run_config = loc.run_config
@@ -329,14 +331,37 @@ def load_actor(checkpoint: str | Located, n_robots: int | None = None) -> Traine
             raise ConfigError(f"checkpoint: {loc.file} holds no actor weights ({ACTOR_PREFIX}*)")
     else:
         state_dict = state
+    env_kwargs = {**recorded_env(loc.file), **env_options(run_config)}
     trained = run_config.get("n_robots")
     if trained is None:
-        n_beams = {**recorded_env(loc.file), **env_options(run_config)}.get("n_beams", EnvConfig.n_beams)
-        trained = n_robots_of_state_dict(state_dict, n_beams)
+        trained = n_robots_of_state_dict(state_dict, env_kwargs.get("n_beams", EnvConfig.n_beams))
     n = resolve_n_robots(loc.n_robots, trained, loc.checkpoint)
     algo = (run_config.get("algo") or {}).get("name")
-    return _build_actor(state_dict, n, run_config, loc.file,
+    return _build_actor(state_dict, n, env_kwargs, None, loc.file,
                         _info(loc.checkpoint, kind, loc.file, algo, run_config.get("seed")))
+
+
+def _from_policy_file(state: dict, loc: Located) -> TrainedActor:
+    """The actor of a policy file, on its own recorded task (nothing beside the file is read)."""
+    try:
+        record = policy_file.check_policy_record(state, loc.file)
+    except ConfigError as err:
+        raise ConfigError(f"{_argument(loc)}: {err}") from err
+    n = resolve_n_robots(loc.n_robots, record["n_robots"], loc.checkpoint)
+    try:
+        model_cfg = policy_file.model_config(record)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{_argument(loc)}: the model entry of {loc.file} is not usable: {err}") from err
+    run = record["run"]
+    shipped = loc.kind == "shipped"
+    kind = "shipped" if shipped else "run" if loc.kind == "run" else "policy"
+    info = _info("shipped" if shipped else loc.checkpoint, kind, loc.file, run.get("algo"), run.get("seed"))
+    return _build_actor(record["actor"], n, policy_file.env_kwargs(record), model_cfg, loc.file, info)
+
+
+def _argument(loc: Located) -> str:
+    """How an error message names the checkpoint argument: ``checkpoint=shipped:cpo`` or ``checkpoint``."""
+    return f"checkpoint={loc.checkpoint}" if loc.kind == "shipped" else "checkpoint"
 
 
 def _controller(name: str, n: int) -> LoadedPolicy:
@@ -360,24 +385,19 @@ def _expert(n: int) -> LoadedPolicy:
 
 
 def recorded_env(file: Path) -> dict:
-    """The env constants recorded for `file` ({} if none).
+    """The env constants recorded beside `file` ({} if none): the run's ``env_config.json``.
 
-    A run's ``env_config.json`` beside it, or the ``env_config`` entry of a shipped policy's
-    provenance JSON (``policy_nN.json``). Runs record every `EnvConfig` field, so they are
-    evaluated on their own task even after a default changes (``config.yaml`` holds only the
-    options that were set).
+    Runs record every `EnvConfig` field, so they are evaluated on their own task even after
+    a default changes (``config.yaml`` holds only the options that were set). Read for a
+    ``checkpoint.pt`` or a bare state dict; a policy file carries its own.
     """
-    path, entry = file.parent / "env_config.json", None
+    path = file.parent / "env_config.json"
     if not path.is_file():
-        path, entry = file.with_suffix(".json"), "env_config"
-        if not path.is_file():
-            return {}
+        return {}
     try:
         recorded = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise ConfigError(f"checkpoint: cannot read {path} ({err})") from err
-    if entry is not None:
-        recorded = recorded.get(entry) or {} if isinstance(recorded, dict) else {}
     return {k: v for k, v in recorded.items() if k in _ENV_FIELDS}
 
 
@@ -404,16 +424,26 @@ def _load_weights(file: Path) -> dict:
     return state
 
 
-def _build_actor(state_dict: dict, n: int, run_config: dict, file: Path, info: dict) -> TrainedActor:
-    """Build the actor for `n` robots with the run's env constants and load `state_dict` into it."""
+def _build_actor(state_dict: dict, n: int, env_kwargs: dict, model_cfg: ModelConfig | None, file: Path,
+                 info: dict) -> TrainedActor:
+    """Build the actor for `n` robots with the run's env constants and load `state_dict` into it.
+
+    Args:
+        state_dict: the actor's weights.
+        n: team size N.
+        env_kwargs: the other `EnvConfig` fields of the run.
+        model_cfg: the layer sizes; None: ``ModelConfig()`` (what training has always used,
+            and so what a file without a ``model`` record was built with).
+        file: the file read, for the messages.
+        info: as `LoadedPolicy.info`.
+    """
     import torch
 
     from connav_rl.models import ModelConfig, make_actor, policy_net
 
-    env_kwargs = {**recorded_env(file), **env_options(run_config)}
+    model_cfg = model_cfg or ModelConfig()
     try:
         env_cfg = EnvConfig(n_robots=n, **env_kwargs)
-        model_cfg = ModelConfig(**run_config["model"]) if run_config.get("model") else None
     except (TypeError, ValueError) as err:
         raise ConfigError(f"checkpoint: the run config of {file} is not usable: {err}") from err
     actor = make_actor(env_cfg, model_cfg)
@@ -431,7 +461,7 @@ def _build_actor(state_dict: dict, n: int, run_config: dict, file: Path, info: d
     actor.eval()
     for p in actor.parameters():
         p.requires_grad_(False)
-    return TrainedActor(actor, env_cfg, env_kwargs, info)
+    return TrainedActor(actor, env_cfg, env_kwargs, info, model_cfg)
 
 
 def numpy_act(module) -> Callable[[np.ndarray], np.ndarray]:

@@ -10,7 +10,8 @@ The run directory (``runs/<algo>_n<N>_s<seed>/<time>`` or a multirun subdir) hol
 ``config.yaml`` (resolved), ``metrics.jsonl`` (one row per update: frames, average
 episode reward and cost, success / connectivity rates, travel time, KL, CPO case, BC
 loss, timesteps per second; ``train/J_c`` is the batch estimate of the constraint value
-that the CPO step used), ``checkpoint.pt`` and ``policy.pt`` (the final actor's state dict).
+that the CPO step used), ``checkpoint.pt`` and ``policy.pt`` (the final actor as a policy
+file, `connav_rl.policy_file`: weights, env constants, model sizes and the run's config).
 
 Per update, the constraint's log (``train/*``): ``J_c`` (in the units of
 ``algo.cost_units``; the limit d is ``algo.cost_limit``), ``constraint_violation`` (c),
@@ -189,7 +190,8 @@ VALIDATION_FILE = "validation.jsonl"
 """The run directory's validation rows (one per validation)."""
 
 BEST_POLICY_FILE = "policy_best.pt"
-"""The run directory's actor of the best validation (a ``policy.pt``-style state dict)."""
+"""The run directory's actor of the best validation (a policy file like ``policy.pt``; its
+``provenance`` holds ``best_validation``: the score, frames and updates)."""
 
 SELECT_BY = "connected_success_rate"
 """The validation metric `policy_best.pt` maximises: success and connectivity in one episode."""
@@ -483,7 +485,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         kept = _rows_to_keep(resumed_from.parent, state["updates"])
     from torchrl.collectors import Collector
 
-    from connav_rl import runlog
+    from connav_rl import policy_file, runlog
+    from connav_rl.models import ModelConfig
 
     run_dir = Path(run_dir)
     runlog.setup_process(cfg.threads, cfg.seed)
@@ -493,10 +496,20 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     log_file = run_dir / LOG_FILE
     env_kwargs = dict(OmegaConf.to_container(cfg.env))
     env, loss, update, expert = build(cfg)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    model_cfg = ModelConfig()  # what build's make_actor(env_cfg) builds the actor with
     frames, updates, wall = 0, 0, 0.0
     logger_id = None
-    # validation state: frames of the last validation, best score and its actor's weights
-    val: dict = {"frames": 0, "score": None, "best_frames": None, "best_actor": None}
+    # validation state: frames of the last validation, best score, its frames, updates and actor's weights
+    val: dict = {"frames": 0, "score": None, "best_frames": None, "best_updates": None, "best_actor": None}
+
+    def save_policy(path: Path, actor, at_frames: int | None, at_updates: int | None, best: bool) -> None:
+        """Write `actor` (a module or its state dict) as a policy file (`connav_rl.policy_file`)."""
+        provenance = {"best_validation": {SELECT_BY: val["score"], "frames": val["best_frames"],
+                                          "updates": val["best_updates"]}} if best else {}
+        policy_file.save_policy_file(path, actor, env.cfg, model_cfg, provenance=provenance,
+                                     run={"algo": cfg.algo.name, "seed": cfg.seed, "frames": at_frames,
+                                          "updates": at_updates, "config": resolved})
     if state is not None:
         try:
             loss.load_state_dict(state["loss"])
@@ -511,7 +524,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_kept_rows(kept, resumed_from.parent, run_dir, frames)
         if val["best_actor"] is not None:
-            runlog.save_checkpoint(run_dir / BEST_POLICY_FILE, val["best_actor"])
+            save_policy(run_dir / BEST_POLICY_FILE, val["best_actor"], val["best_frames"], val["best_updates"],
+                        best=True)
         elif (run_dir / BEST_POLICY_FILE).exists():
             (run_dir / BEST_POLICY_FILE).unlink()  # written after the checkpoint, or by another run
     else:
@@ -520,7 +534,6 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             if path.exists():
                 path.unlink()  # a re-run in the same directory starts fresh files
         runlog.keep_csv_scalars(run_dir / "csv", run_dir / "csv", -1)  # and fresh CSV logs
-    resolved = OmegaConf.to_container(cfg, resolve=True)
     runlog.write_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     # every env constant of the task, so a later change of a default cannot silently change it
     runlog.write_atomic(run_dir / ENV_CONFIG_FILE, json.dumps(dataclasses.asdict(env.cfg), indent=1) + "\n")
@@ -546,8 +559,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         best = val["score"] is None or metrics[SELECT_BY] > val["score"]
         if best:
             actor_state = {k: v.detach().clone() for k, v in loss.actor_network.state_dict().items()}
-            val.update(score=metrics[SELECT_BY], best_frames=frames, best_actor=actor_state)
-            runlog.save_checkpoint(run_dir / BEST_POLICY_FILE, actor_state)
+            val.update(score=metrics[SELECT_BY], best_frames=frames, best_updates=updates, best_actor=actor_state)
+            save_policy(run_dir / BEST_POLICY_FILE, actor_state, frames, updates, best=True)
         val["frames"] = frames
         row_v = {"update": updates, "frames": frames, **metrics, "best": best,
                  "best_frames": val["best_frames"], "wall_s": time.perf_counter() - t_val}
@@ -623,7 +636,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     if cfg.validation.every and val["frames"] != frames:
         validation_step()  # the last actor is always a candidate
     checkpoint()
-    runlog.save_checkpoint(run_dir / "policy.pt", loss.actor_network.state_dict())
+    save_policy(run_dir / "policy.pt", loss.actor_network, frames, updates, best=False)
     runlog.finish_logger(logger)
     best = {} if val["score"] is None else {"best_validation": {SELECT_BY: val["score"],
                                                                 "frames": val["best_frames"]}}

@@ -27,7 +27,7 @@ from connav_env.controllers import go_to_goal, lambda2_controller
 from connav_env.evaluation import evaluate
 from connav_env.maps import TEST_SEED0
 from connav_rl import evaluate as ev
-from connav_rl import policies
+from connav_rl import policies, policy_file
 from connav_rl.configs import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -173,11 +173,16 @@ def test_policy_matches_the_actor_mean_and_a_bare_policy_file_gives_its_team_siz
         policies.load_policy(str(bare), 4)
 
 
+def _ship(path: Path, run_dir: Path, **env) -> None:
+    """The run's actor as a shipped policy file, as experiments/ship_policies.py writes one."""
+    policy_file.save_policy_file(path, torch.load(run_dir / "policy.pt", weights_only=True),
+                                 EnvConfig(n_robots=3, **env), None,
+                                 run={"algo": "cpo_bc", "seed": 1, "config": {"n_robots": 3}})
+
+
 def test_shipped_loads_the_packaged_file_of_the_approach_and_team_size(run_dir, tmp_path, monkeypatch):
     shipped = tmp_path / "policy_cpo_bc_n3.pt"
-    shipped.write_bytes((run_dir / "policy.pt").read_bytes())
-    shipped.with_suffix(".json").write_text(json.dumps(
-        {"algo": "cpo_bc", "seed": 1, "config": {"n_robots": 3, "env": {"max_cycles": 300}}}))
+    _ship(shipped, run_dir)
     monkeypatch.setattr(policies, "data_path", lambda name: tmp_path / name)
     report = ev.run(_cfg(checkpoint="shipped", n_robots=3, n_maps=2, max_cycles=SHORT))
     direct = ev.run(_cfg(checkpoint=str(run_dir), n_maps=2, max_cycles=SHORT))
@@ -192,11 +197,12 @@ def test_shipped_loads_the_packaged_file_of_the_approach_and_team_size(run_dir, 
         policies.load_policy("shipped:cpo", 3)
     with pytest.raises(ConfigError, match=r"^checkpoint=shipped:ppo: no such shipped approach 'ppo'"):
         policies.load_policy("shipped:ppo", 3)
-    # the provenance's env_config (written by experiments/ship_policies.py) fixes the task
-    meta = json.loads(shipped.with_suffix(".json").read_text())
-    meta["env_config"] = dataclasses.asdict(EnvConfig(n_robots=3, goal_radius=0.9))
-    shipped.with_suffix(".json").write_text(json.dumps(meta))
+    # the file's env entry (written by experiments/ship_policies.py) fixes the task
+    _ship(shipped, run_dir, goal_radius=0.9)
     assert policies.load_policy("shipped", 3).env_kwargs["goal_radius"] == 0.9
+    torch.save(torch.load(run_dir / "policy.pt", weights_only=True), shipped)  # a bare state dict
+    with pytest.raises(ConfigError, match=r"^checkpoint=shipped: .*policy_cpo_bc_n3.pt is not a connav_policy file"):
+        policies.load_policy("shipped", 3)
 
 
 def test_gif_option_renders_the_evaluated_episode(tmp_path):
@@ -333,10 +339,10 @@ def test_every_approach_is_shipped_for_3_4_and_5_robots():
 
 @pytest.mark.parametrize(("algo", "n"), SHIPPED)
 def test_each_shipped_policy_reproduces_the_test_evaluation_in_its_provenance(algo, n, one_torch_thread):
-    meta = json.loads(policies.shipped_policy_path(n, algo).with_suffix(".json").read_text())
-    recorded = meta["test_evaluation"]
+    meta = policy_file.read_policy_file(policies.shipped_policy_path(n, algo))
+    recorded = meta["provenance"]["test_evaluation"]
     report = ev.run(_cfg(checkpoint=f"shipped:{algo}", n_robots=n, n_maps=recorded["n_maps"]))
-    assert report["map_seed"] == recorded["map_seed"] and report["algo"] == meta["algo"] == algo
+    assert report["map_seed"] == recorded["map_seed"] and report["algo"] == meta["run"]["algo"] == algo
     # deterministic, but float32 round-off may differ between CPUs: allow one episode of 100 to flip
     for key in ("success_rate", "connectivity_rate", "collision_rate", "timeout_rate"):
         assert abs(report[key] - recorded[key]) <= 1 / recorded["n_maps"] + 1e-12, key

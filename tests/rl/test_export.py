@@ -29,6 +29,7 @@ from connav_rl import export, policies, runlog
 from connav_rl.configs import ConfigError
 from connav_rl.models import ACTION_KEY, OBS_KEY, make_actor, make_critic, policy_net
 from connav_rl.objectives.cpo import CPOLoss
+from connav_rl.policy_file import save_policy_file
 
 try:
     from tests.env.test_deploy import raycast_scan
@@ -188,7 +189,7 @@ def test_shipped_resolves_policy_algo_n_and_says_when_absent(tmp_path, monkeypat
     with pytest.raises(ConfigError, match=r"no shipped cpo_bc policy for n_robots=2 .*policy_cpo_bc_n2\.pt is missing"):
         export.load_net("shipped", 2)
     actor = bold_actor(2, seed=3)
-    torch.save(actor.state_dict(), tmp_path / "policy_cpo_n2.pt")
+    save_policy_file(tmp_path / "policy_cpo_n2.pt", actor, EnvConfig(n_robots=2))  # as ship_policies.py writes it
     net, cfg, label = export.load_net("shipped:cpo", 2)
     assert cfg.n_robots == 2 and label == "shipped:policy_cpo_n2.pt"
     obs = export.random_observations(cfg, 16)

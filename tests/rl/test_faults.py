@@ -29,6 +29,7 @@ import torch
 from omegaconf import OmegaConf
 
 from connav_rl import configs, runlog
+from connav_rl.policy_file import read_policy_file
 from tests.rl.test_train import FPB, REPO, TINY, _env
 
 UPDATES = 6
@@ -225,7 +226,7 @@ def test_a_run_killed_at_any_of_these_instants_resumes_with_nothing_lost_or_coun
         final = runlog.load_checkpoint(run_dir / "checkpoint.pt")
         assert (final["updates"], final["frames"]) == (UPDATES, UPDATES * FPB), name
         assert final["validation"]["best_frames"] == best_frames and final["validation"]["score"] == score, name
-        best = torch.load(run_dir / "policy_best.pt", weights_only=True)
+        best = read_policy_file(run_dir / "policy_best.pt")["actor"]
         assert best.keys() == final["validation"]["best_actor"].keys(), name
         assert all(torch.equal(best[k], final["validation"]["best_actor"][k]) for k in best), name
         if SCENARIOS[name][3]:  # scripted scores: the best is still the checkpoint's, not the killed run's

@@ -32,6 +32,8 @@ from connav_env.config import EnvConfig
 from connav_rl import configs, runlog
 from connav_rl import train as train_module
 from connav_rl.expert import ExpertNet, save_expert
+from connav_rl.models import ModelConfig
+from connav_rl.policy_file import read_policy_file
 from connav_rl.train import _resume_state, episode_metrics
 
 REPO = Path(__file__).resolve().parents[2]
@@ -81,7 +83,8 @@ def _rows(run_dir: Path) -> list[dict]:
 
 def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> list[dict]:
     """The artifacts of a finished run: policy, resolved config, per-update metrics."""
-    policy = torch.load(run_dir / "policy.pt", weights_only=True)
+    record = read_policy_file(run_dir / "policy.pt")
+    policy = record["actor"]
     assert policy and all(isinstance(v, torch.Tensor) for v in policy.values())
     text = (run_dir / "config.yaml").read_text()
     assert "${" not in text  # resolved
@@ -91,6 +94,13 @@ def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> lis
     assert recorded == dataclasses.asdict(EnvConfig(n_robots=4, **{k: v for k, v in cfg.env.items()
                                                                     if k != "split"}))
     rows = _rows(run_dir)
+    # the policy file describes itself: the same constants, the default model, the run and its config
+    assert {"n_robots": record["n_robots"], **record["env"]} == recorded
+    assert record["model"] == {k: list(v) if isinstance(v, tuple) else v
+                               for k, v in dataclasses.asdict(ModelConfig()).items()}
+    assert (record["run"]["algo"], record["run"]["seed"]) == (algo, seed)
+    assert (record["run"]["frames"], record["run"]["updates"]) == (rows[-1]["frames"], updates)
+    assert record["run"]["config"] == OmegaConf.to_container(cfg) and record["provenance"] == {}
     assert [r["update"] for r in rows] == list(range(1, updates + 1))
     assert [r["frames"] for r in rows] == [FPB * u for u in range(1, updates + 1)]
     for row in rows:
@@ -477,22 +487,30 @@ def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_r
             "progress=false", "checkpoint_every=4"]
     run_dir = tmp_path / "run"
     train_module.run(_compose(*base, "total_frames=256"), run_dir)
-    best = torch.load(run_dir / "policy_best.pt", weights_only=True)
+    best_file = read_policy_file(run_dir / "policy_best.pt")
+    best = best_file["actor"]
     rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
     assert [r["best"] for r in rows] == [True, True, False, False]  # a tie keeps the earlier actor
     assert [r["best_frames"] for r in rows] == [64, 128, 128, 128]
     assert len(seen) == 4 and seen[1].keys() == best.keys()
     assert all(torch.equal(best[k], seen[1][k]) for k in best)
     assert not all(torch.equal(seen[1][k], seen[3][k]) for k in best)  # the actor did change since
-    final = torch.load(run_dir / "policy.pt", weights_only=True)
+    final = read_policy_file(run_dir / "policy.pt")["actor"]
     assert all(torch.equal(final[k], seen[3][k]) for k in final)  # the last validation saw the final actor
     # resumed for 2 more updates: neither 0.4 nor 0.3 beats 0.5, so the restored file stays
     (run_dir / "policy_best.pt").unlink()  # the checkpoint restores it
     train_module.run(_compose(*base, "total_frames=384", f"resume={run_dir}"), run_dir)
     rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
     assert [r["best"] for r in rows] == [True, True, False, False, False, False]
-    best = torch.load(run_dir / "policy_best.pt", weights_only=True)
+    restored = read_policy_file(run_dir / "policy_best.pt")
+    best = restored["actor"]
     assert all(torch.equal(best[k], seen[1][k]) for k in best)
+    # the weights' frames and updates, and the validation that selected them, survive the resume
+    assert (best_file["run"]["frames"], best_file["run"]["updates"]) == (128, 2)
+    assert best_file["provenance"] == {"best_validation": {train_module.SELECT_BY: 0.5, "frames": 128, "updates": 2}}
+    assert restored["provenance"] == best_file["provenance"]
+    assert {k: v for k, v in restored["run"].items() if k != "config"} == {
+        k: v for k, v in best_file["run"].items() if k != "config"}
 
 
 def test_validation_rows_match_the_evaluate_command_on_the_same_maps(tmp_path, expert_path):
@@ -768,6 +786,6 @@ def test_collecting_ahead_while_the_critics_fit_gives_the_same_run(tmp_path, exp
         rows[ahead] = [json.loads(line) for line in lines]
     assert len(rows[True]) == 3 and all(r["time_collect"] > 0 for r in rows[True])
     assert _without_timings(rows[True]) == _without_timings(rows[False])
-    policies = [torch.load(tmp_path / f"run_{a}" / "policy.pt", weights_only=True) for a in (False, True)]
+    policies = [read_policy_file(tmp_path / f"run_{a}" / "policy.pt")["actor"] for a in (False, True)]
     for k in policies[0]:
         assert torch.equal(policies[0][k], policies[1][k]), k

@@ -33,8 +33,8 @@ earliest wins a tie), the run's model selection. ``python -m connav_rl.evaluate
 checkpoint=<run dir>/policy_best.pt`` evaluates it; ``checkpoint=<run dir>`` stays the last
 actor.
 
-``wall_time`` and ``timesteps_per_s`` include the validations (about 1.4 s each for 100
-maps on a 2-core machine; ``wall_s`` in ``validation.jsonl``). Each row also holds the
+``wall_time`` and ``timesteps_per_s`` include the validations (each one's seconds are
+``wall_s`` in ``validation.jsonl``). Each row also holds the
 seconds of that batch's phases: ``time_collect`` (the collector's rollout),
 ``time_expert`` (the BC labels) and `CPOUpdate.step`'s ``time_advantages``,
 ``time_gradients``, ``time_cpo_step``, ``time_line_search`` and ``time_critics``.

@@ -61,7 +61,7 @@ SCRIPTED_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/%.json)
 SCRIPTED_BEST_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/best/%.json)
 VALIDATION_RUNS := $(filter $(RUNS:%=$(RUNS_DIR)/%/validation.jsonl),$(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl))
 REF_EVALS := $(foreach p,scripted expert lambda2,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
-EVAL_DEPS := $(wildcard connav_env/*.py connav_env/maps/*.py) connav_rl/evaluate.py connav_rl/policies.py connav_rl/models.py
+EVAL_DEPS := $(wildcard connav_env/*.py connav_env/maps/*.py) connav_rl/evaluate.py connav_rl/policy_eval.py connav_rl/policies.py connav_rl/models.py
 # the tables take every evaluation present: git keeps the JSONs, not the runs' weights
 TABLE_EVALS := $(sort $(RUN_EVALS) $(wildcard $(EVAL_DIR)/*.json))
 BEST_TABLE_EVALS := $(sort $(BEST_EVALS) $(wildcard $(EVAL_DIR)/best/*.json))

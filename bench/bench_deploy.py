@@ -5,7 +5,7 @@ observation (pose, velocity, goal, 3 teammates: N = 4), run the exported ONNX po
 onnxruntime on one thread, shrink to v_max and rotate into the robot's frame. The target is
 at most 1 ms a call on this machine; the real robot's budget is 100 ms (10 Hz) on a much
 slower board. The policy is the paper's network (`connav_rl.models`) exported by
-`connav_rl.export` from an untrained actor (the weights do not change the time), or the
+`connav_rl.onnx_export` from an untrained actor (the weights do not change the time), or the
 file given with ``--policy``. Scans: 400 readings (an RPLIDAR A2 at 10 Hz) and 1600 (A3),
 with some ``inf`` and ``NaN`` readings. Other processes share a small machine: the JSON
 keeps the load average.
@@ -46,8 +46,8 @@ def make_policy(folder: str | Path, n_robots: int = N_ROBOTS) -> Path:
     import torch
 
     from connav_env.config import EnvConfig
-    from connav_rl.export import export_onnx
     from connav_rl.models import make_actor, policy_net
+    from connav_rl.onnx_export import export_onnx
 
     torch.manual_seed(0)
     cfg = EnvConfig(n_robots=n_robots)

@@ -1,6 +1,6 @@
 """End-to-end training speed of ``python -m connav_rl.train`` at its default configuration; not a test.
 
-Runs `connav_rl.train.run` for a few batches (validation and logging off, nothing else
+Runs `connav_rl.training.run` for a few batches (validation and logging off, nothing else
 changed) for each team size and reads the per-batch phase times the trainer writes to
 ``metrics.jsonl``: ``time_collect`` (the TorchRL collector's rollout), ``time_expert``
 (the BC labels), and `CPOUpdate.step`'s ``time_advantages``, ``time_gradients`` (g, b and
@@ -56,10 +56,10 @@ def bench_train(n_robots: int, batches: int = 6, algo: str = "cpo_bc",
     """
     from hydra import compose, initialize_config_dir
 
-    from connav_rl import configs, train
+    from connav_rl import schema, training
 
-    configs.register()
-    with initialize_config_dir(config_dir=configs.CONF_DIR, version_base="1.3"):
+    schema.register()
+    with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
         base = compose("config", overrides=[f"algo={algo}"])
         fpb = base.algo.frames_per_batch
         cfg = compose("config", overrides=[f"algo={algo}", f"n_robots={n_robots}", "logger=none",
@@ -68,7 +68,7 @@ def bench_train(n_robots: int, batches: int = 6, algo: str = "cpo_bc",
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        train.run(cfg, tmp)
+        training.run(cfg, tmp)
         wall = time.perf_counter() - t0
         with open(os.path.join(tmp, "metrics.jsonl")) as f:
             rows = [json.loads(line) for line in f if line.strip()]

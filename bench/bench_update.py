@@ -4,7 +4,7 @@ N_batch counts timesteps of the *team* (paper Table II: 2048): a batch of 2048 t
 of 4 robots is 8192 robot-transitions, laid out as ``[envs, T]`` with the robots in the
 ``agents`` group (``[envs, T, 4]``), exactly what the connav TorchRL env and a TorchRL
 collector produce. The networks are those of `connav_rl.models` (lidar Conv1D encoder,
-obs dim 90 + 2 + 2 + 6 = 100). The loss has the training defaults (`connav_rl.configs.AlgoConfig`:
+obs dim 90 + 2 + 2 + 6 = 100). The loss has the training defaults (`connav_rl.schema.AlgoConfig`:
 GAE, lambda_e = 1, per-step cost, cross-fitted dual). One update = advantages and Eq. 11
 targets, g and b (and their halves), the KL Fisher-vector product, three CG solves of
 ``cg_iters`` products in lockstep, the CPO step, the backtracking line search and both
@@ -133,9 +133,9 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
     import torch
 
     from connav_env.config import EnvConfig
-    from connav_rl.configs import AlgoConfig
     from connav_rl.models import make_actor, make_critic
     from connav_rl.objectives import CONNAV_KEYS, CPOLoss, CPOUpdate
+    from connav_rl.schema import AlgoConfig
 
     torch.manual_seed(seed)
     cfg = EnvConfig(n_robots=n_robots)

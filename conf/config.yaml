@@ -14,7 +14,7 @@ defaults:
 
 hydra:
   run:
-    # a resumed run continues in the checkpoint's own directory (configs.resume_run_dir)
+    # a resumed run continues in the checkpoint's own directory (connav_rl.schema.resume_run_dir)
     dir: ${connav_run_dir:${resume},runs/${algo.name}_n${n_robots}_s${seed}/${now:%Y-%m-%d_%H-%M-%S}}
   output_subdir: ${connav_hydra_subdir:${resume},${now:%Y-%m-%d_%H-%M-%S}}
   sweep:

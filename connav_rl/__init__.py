@@ -2,9 +2,12 @@
 
 It holds the TorchRL environment over `connav_env.VectorEnv` (`envs`), the policy, value
 and cost-value networks of section III-D (`models`), the trust-region math and the CPO
-loss module (`objectives`), the single-robot SAC expert (`expert`) and the Hydra entry
-points (`train`, `train_expert`, `evaluate`). It needs the ``rl`` extra
-(torch, torchrl, tensordict, hydra-core); the environment alone (`connav_env`) does not.
+loss module (`objectives`), the single-robot SAC expert (`expert`), the training, resume,
+evaluation and export libraries (`training`, `resume`, `expert_training`, `policy_eval`,
+`onnx_export`, with the config schema `schema`) and the command modules of
+``python -m connav_rl.<command>`` (`train`, `train_expert`, `evaluate`, `export`, `plots`),
+which hold only their command line. It needs the ``rl`` extra (torch, torchrl, tensordict,
+hydra-core); the environment alone (`connav_env`) does not.
 
 Importing this package only checks that the extra is installed (without importing it),
 so that a missing dependency is reported in one line instead of a deep traceback.

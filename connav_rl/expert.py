@@ -188,12 +188,13 @@ def shipped_path(name: str = "expert.pt") -> Path:
 
 
 def save_expert(net: ExpertNet, path: str | Path, meta: dict | None = None) -> None:
-    """Write the expert's weights (``.pt``, a plain state dict) and its metadata (``.json``)."""
+    """Write the expert's weights (``.pt``, a plain state dict) and its metadata (``.json``), each atomically."""
+    from connav_rl import runlog
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(net.state_dict(), path)
+    runlog.save_checkpoint(path, net.state_dict())
     if meta is not None:
-        path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+        runlog.write_atomic(path.with_suffix(".json"), json.dumps(meta, indent=2) + "\n")
 
 
 def load_expert(path: str | Path | None = None, cfg: EnvConfig | None = None) -> Expert:

@@ -98,7 +98,7 @@ def plot_curves(runs: Sequence[Run], key: str, out: str | Path, ylabel: str, win
 
 
 def plot_lambda2(episodes: Sequence[dict], labels: Sequence[str], out: str | Path, title: str = "") -> Path:
-    """lambda2 against time for recorded episodes (`connav_rl.evaluate.record_episode`), Fig. 5c style."""
+    """lambda2 against time for recorded episodes (`connav_rl.policy_eval.record_episode`), Fig. 5c style."""
     fig, ax = _figure()
     for episode, label in zip(episodes, labels):
         ax.plot(episode["time"], episode["lambda2"], drawstyle="steps-post", lw=1.5,

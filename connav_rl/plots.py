@@ -171,7 +171,7 @@ def _load_policies(args) -> list:
 
 
 def _cmd_lambda2(args) -> Path:
-    from connav_rl.evaluate import env_kwargs_for, record_episode
+    from connav_rl.policy_eval import env_kwargs_for, record_episode
 
     opts = _episode_options(args)
     if args.labels is not None and len(args.labels) != len(args.checkpoints):
@@ -191,7 +191,7 @@ def _cmd_lambda2(args) -> Path:
 
 
 def _cmd_gif(args) -> Path:
-    from connav_rl.evaluate import env_kwargs_for, episode_line, save_episode_gif
+    from connav_rl.policy_eval import env_kwargs_for, episode_line, save_episode_gif
 
     opts = _episode_options(args)
     if args.size < 64:
@@ -243,7 +243,7 @@ COMMANDS = {"curves": _cmd_curves, "lambda2": _cmd_lambda2, "gif": _cmd_gif, "ta
 
 def main(argv: Sequence[str] | None = None):
     """Command-line entry point (see the module docstring); returns the subcommand's result."""
-    from connav_rl.configs import ConfigError
+    from connav_rl.schema import ConfigError
 
     args = _parser().parse_args(argv)
     try:

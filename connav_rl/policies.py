@@ -34,7 +34,7 @@ are read; a mismatch is a `ConfigError` naming both.
 `load_actor` is the one loader of trained weights: it returns the TorchRL actor and the
 `EnvConfig` it was trained with (a policy file's own; else the run's recorded
 ``env_config.json``, then its config's ``env`` options), for `load_policy` here and for
-`connav_rl.export`.
+`connav_rl.onnx_export`.
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ import numpy as np
 
 from connav_env.config import EnvConfig
 from connav_rl import policy_file
-from connav_rl.configs import ConfigError
 from connav_rl.provenance import portable_path
+from connav_rl.schema import ConfigError
 
 if TYPE_CHECKING:  # torch is imported only when weights are loaded
     from torchrl.modules import ProbabilisticActor

@@ -1,7 +1,7 @@
 """The policy file: a trained actor's weights with everything needed to rebuild and judge it.
 
 A policy file (a run directory's ``policy.pt`` and ``policy_best.pt``, written by
-`connav_rl.train`; the shipped ``connav_rl/data/policy_<algo>_n{N}.pt``, written by
+`connav_rl.training`; the shipped ``connav_rl/data/policy_<algo>_n{N}.pt``, written by
 ``experiments/ship_policies.py``) is one `torch.save`d dict that
 ``torch.load(path, weights_only=True)`` reads: plain dicts (string keys), lists, strings,
 ints, floats, booleans, None and tensors only. Its entries:
@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from connav_env.config import EnvConfig
-from connav_rl.configs import ConfigError
+from connav_rl.schema import ConfigError
 
 if TYPE_CHECKING:  # torch is imported only when a file is written or read
     from torch import nn

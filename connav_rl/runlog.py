@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from connav_rl.configs import ConfigError
+from connav_rl.schema import ConfigError
 
 PROGRESS_MODES = ("auto", "bar", "lines")
 """Values of the ``progress`` option: a bar on a terminal (``auto``), always a bar, plain lines."""

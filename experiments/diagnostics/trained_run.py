@@ -18,7 +18,7 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
         num_envs: parallel maps per batch instead of the run's.
 
     Returns:
-        ``(cfg, env, loss, update, expert)`` as `connav_rl.train.build` makes them, with the
+        ``(cfg, env, loss, update, expert)`` as `connav_rl.training.build` makes them, with the
         trained weights loaded into ``loss``; ``expert`` is None for plain CPO.
     """
     from connav_rl import runlog
@@ -26,8 +26,8 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
     runlog.set_threads(1)
     from omegaconf import OmegaConf
 
-    from connav_rl.configs import AlgoConfig
-    from connav_rl.train import build
+    from connav_rl.schema import AlgoConfig
+    from connav_rl.training import build
 
     run = Path(run)
     cfg = OmegaConf.load(run / "config.yaml")

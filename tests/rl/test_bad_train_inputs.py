@@ -4,7 +4,7 @@ The same scheme as ``tests/env/test_bad_inputs.py`` (whose `readme_rows` reads t
 each row of the table between the ``bad-train-inputs`` markers names a case here, and the
 case must give the kind of result and the message excerpt that the row states. ``exit 1``
 is what the command line gives: the case runs the entry point's job through
-`connav_rl.configs.run_job` (as ``python -m connav_rl.train`` does, with the command-line
+`connav_rl.cli.run_job` (as ``python -m connav_rl.train`` does, with the command-line
 options it names), and the message must be one line starting with ``error:``. A case about
 a run directory checks that none of the run's files changed.
 """
@@ -23,8 +23,7 @@ from types import SimpleNamespace
 import pytest
 from omegaconf import OmegaConf
 
-from connav_rl import configs, runlog
-from connav_rl import train as train_module
+from connav_rl import cli, runlog, schema, training
 from tests.env.test_bad_inputs import check_row, readme_rows
 from tests.rl.test_train import FPB, TINY, _compose
 
@@ -40,8 +39,8 @@ def _trained(tmp_path: Path) -> Path:
         import tempfile
 
         where = Path(tempfile.mkdtemp(prefix="connav_bad_inputs_")) / "run"
-        train_module.run(_compose("algo=cpo", "n_robots=3", *TINY, f"total_frames={2 * FPB}", "checkpoint_every=1",
-                                  f"validation.every={FPB}", "logger=csv", "progress=lines"), where)
+        training.run(_compose("algo=cpo", "n_robots=3", *TINY, f"total_frames={2 * FPB}", "checkpoint_every=1",
+                              f"validation.every={FPB}", "logger=csv", "progress=lines"), where)
         _TEMPLATE["run"] = where
     run_dir = tmp_path / "run"
     shutil.copytree(_TEMPLATE["run"], run_dir)
@@ -58,7 +57,7 @@ def _drop_template():
 def _files(run_dir: Path) -> dict[str, bytes]:
     """The run's files (Hydra's records and the log left out: Hydra writes those before the job)."""
     return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
-            if p.is_file() and ".hydra" not in p.parts and p.name != train_module.LOG_FILE}
+            if p.is_file() and ".hydra" not in p.parts and p.name != training.LOG_FILE}
 
 
 def _job(monkeypatch, run, cfg, output_dir: Path, overrides: list[str]) -> None:
@@ -68,14 +67,14 @@ def _job(monkeypatch, run, cfg, output_dir: Path, overrides: list[str]) -> None:
     hydra_cfg = SimpleNamespace(runtime=SimpleNamespace(output_dir=str(output_dir)),
                                 overrides=SimpleNamespace(task=list(overrides)))
     monkeypatch.setattr(HydraConfig, "get", staticmethod(lambda: hydra_cfg))
-    configs.run_job(run, cfg)
+    cli.run_job(run, cfg)
 
 
 def _train(monkeypatch, tmp_path: Path, *overrides: str) -> None:
     """``python -m connav_rl.train <overrides>`` (run directory: the resumed one, else a new one)."""
     cfg = _compose(*overrides)
-    output_dir = Path(configs.resume_run_dir(cfg.resume, str(tmp_path / "new")))
-    _job(monkeypatch, train_module.run, cfg, output_dir, list(overrides))
+    output_dir = Path(schema.resume_run_dir(cfg.resume, str(tmp_path / "new")))
+    _job(monkeypatch, training.run, cfg, output_dir, list(overrides))
 
 
 def _refused_without_change(monkeypatch, tmp_path: Path, run_dir: Path, *overrides: str) -> None:
@@ -205,7 +204,7 @@ def progress_zero_columns(tmp_path, monkeypatch):
 
 
 def _evaluate(tmp_path, monkeypatch, **options) -> None:
-    from connav_rl import evaluate as ev
+    from connav_rl import policy_eval as ev
 
     def evaluated(*args, **kwargs):
         raise AssertionError("the maps were played before the output path was checked")

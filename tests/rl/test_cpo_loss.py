@@ -128,8 +128,8 @@ def normal_params(actor, td):
 
 
 def test_settings_have_one_source_the_algo_config_is_the_two_component_configs():
-    from connav_rl.configs import AlgoConfig
     from connav_rl.objectives import CPOLossConfig
+    from connav_rl.schema import AlgoConfig
 
     loss_fields = [f.name for f in dataclasses.fields(CPOLossConfig)]
     own = {f.name for f in dataclasses.fields(AlgoConfig)} - set(loss_fields) - UPDATE_FIELDS

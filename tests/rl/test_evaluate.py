@@ -26,9 +26,9 @@ from connav_env.config import EnvConfig
 from connav_env.controllers import go_to_goal, lambda2_controller
 from connav_env.evaluation import evaluate
 from connav_env.maps import TEST_SEED0
-from connav_rl import evaluate as ev
 from connav_rl import policies, policy_file
-from connav_rl.configs import ConfigError
+from connav_rl import policy_eval as ev
+from connav_rl.schema import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",

@@ -10,14 +10,14 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from connav_env.config import EnvConfig, obs_layout
-from connav_rl import configs
+from connav_rl import schema
 from connav_rl.expert import ExpertNet, expert_view, load_expert, save_expert, shipped_path
-from connav_rl.train_expert import run
+from connav_rl.expert_training import run
 
 
 def _cfg(*overrides):
-    configs.register()
-    with initialize_config_dir(config_dir=configs.CONF_DIR, version_base="1.3"):
+    schema.register()
+    with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
         return compose("expert", overrides=list(overrides))
 
 
@@ -46,7 +46,7 @@ def test_resume_continues_the_frame_count(tmp_path, monkeypatch):
 
 
 def test_bad_config_names_the_option(tmp_path):
-    with pytest.raises(configs.ConfigError, match="num_envs"):
+    with pytest.raises(schema.ConfigError, match="num_envs"):
         run(_cfg("num_envs=0"), tmp_path)
     with pytest.raises(Exception, match="not_a_key"):
         _cfg("not_a_key=3")

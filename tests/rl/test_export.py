@@ -1,6 +1,6 @@
 """`python -m connav_rl.export`: the ONNX file acts like the torch actor and carries its spec.
 
-The policies are untrained actors (`make_actor`), saved the way `connav_rl.train` saves
+The policies are untrained actors (`make_actor`), saved the way `connav_rl.training` saves
 them, with the last layer scaled up so that the mean often leaves the v_max disc and the
 limit is exercised. The truth is the TorchRL actor itself (deterministic mode), shrunk here
 with an independent numpy formula.
@@ -25,11 +25,11 @@ from connav_env import deploy
 from connav_env.config import EnvConfig, obs_layout
 from connav_env.maps import MapSet, generate_map
 from connav_env.sim import Simulator
-from connav_rl import export, policies, runlog
-from connav_rl.configs import ConfigError
+from connav_rl import export, onnx_export, policies, runlog
 from connav_rl.models import ACTION_KEY, OBS_KEY, make_actor, make_critic, policy_net
 from connav_rl.objectives.cpo import CPOLoss
 from connav_rl.policy_file import save_policy_file
+from connav_rl.schema import ConfigError
 
 try:
     from tests.env.test_deploy import raycast_scan
@@ -50,7 +50,7 @@ def bold_actor(n_robots: int, seed: int = 0):
 
 
 def save_run(run_dir, actor, n_robots: int):
-    """A run directory as `connav_rl.train.run` leaves it: config.yaml and policy.pt."""
+    """A run directory as `connav_rl.training.run` leaves it: config.yaml and policy.pt."""
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(OmegaConf.create({"n_robots": n_robots, "seed": 0,
                                      "env": {"split": "train", "max_cycles": 300}}), run_dir / "config.yaml")
@@ -85,7 +85,7 @@ def test_cli_writes_beside_the_run_and_agrees_with_torch(exported, capsys):
 def test_onnx_action_is_the_actors_mean_limited_to_v_max(exported):
     actor, run_dir, _ = exported
     cfg = EnvConfig(n_robots=N)
-    obs = export.random_observations(cfg, 400, seed=11)
+    obs = onnx_export.random_observations(cfg, 400, seed=11)
     raw, want = actor_actions(actor, obs, cfg.max_speed)
     over = np.linalg.norm(raw, axis=1) > cfg.max_speed
     assert 20 < over.sum() < len(over) - 20  # both sides of the limit
@@ -132,7 +132,7 @@ def test_robot_sensors_to_command_match_the_actor_on_simulator_geometry(exported
 def test_checkpoint_and_bare_policy_sources(tmp_path, one_torch_thread):
     actor = bold_actor(N, seed=1)
     cfg = EnvConfig(n_robots=N)
-    obs = export.random_observations(cfg, 64, seed=2)
+    obs = onnx_export.random_observations(cfg, 64, seed=2)
     _, want = actor_actions(actor, obs, cfg.max_speed)
     loss = CPOLoss(actor, make_critic(cfg, "state_value"), make_critic(cfg, "cost_value"))
     ckpt = tmp_path / "ckpt" / "checkpoint.pt"
@@ -142,22 +142,22 @@ def test_checkpoint_and_bare_policy_sources(tmp_path, one_torch_thread):
     bare.parent.mkdir()
     torch.save(actor.state_dict(), bare)
     for source, n in ((ckpt, None), (ckpt.parent, N), (bare, None), (bare, N)):
-        net, got_cfg, label = export.load_net(source, n)
+        net, got_cfg, label = onnx_export.load_net(source, n)
         assert got_cfg.n_robots == N and label.endswith(("checkpoint.pt", "weights.pt"))
-        out = export.DeployablePolicy(net, got_cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
+        out = onnx_export.DeployablePolicy(net, got_cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
         np.testing.assert_allclose(out, want, rtol=0, atol=1e-6)
     with pytest.raises(ConfigError, match="n_robots=4 does not match the checkpoint: .*trained with n_robots=3"):
-        export.load_net(ckpt, 4)
+        onnx_export.load_net(ckpt, 4)
     with pytest.raises(ConfigError, match="n_robots=4 does not match the checkpoint: .*trained with n_robots=3"):
-        export.load_net(bare, 4)  # N read from the width of the weights' input
+        onnx_export.load_net(bare, 4)  # N read from the width of the weights' input
     torch.save({"weights": torch.zeros(3)}, tmp_path / "junk.pt")
     with pytest.raises(ConfigError, match="junk.pt do not fit a policy"):
-        export.load_net(tmp_path / "junk.pt")
+        onnx_export.load_net(tmp_path / "junk.pt")
     with pytest.raises(ConfigError, match="no run directory or file at"):
-        export.load_net(tmp_path / "nowhere")
+        onnx_export.load_net(tmp_path / "nowhere")
     for name in ("scripted", "lambda2"):
         with pytest.raises(ConfigError, match=f"checkpoint={name} is not a trained team policy"):
-            export.load_net(name)
+            onnx_export.load_net(name)
 
 
 def test_the_runs_recorded_constants_are_exported_and_a_mismatch_is_refused(tmp_path, one_torch_thread):
@@ -173,7 +173,7 @@ def test_the_runs_recorded_constants_are_exported_and_a_mismatch_is_refused(tmp_
     (run_dir / "env_config.json").write_text(json.dumps(dataclasses.asdict(slow)))
     res = export.main([str(run_dir), "--out", str(tmp_path / "slow.onnx")])
     assert float(res["spec"]["max_speed"]) == 0.5
-    obs = export.random_observations(slow, 200, seed=5)
+    obs = onnx_export.random_observations(slow, 200, seed=5)
     raw, want = actor_actions(actor, obs, 0.5)
     assert (np.linalg.norm(raw, axis=1) > 0.5).sum() > 20
     runtime = deploy.PolicyRuntime(tmp_path / "slow.onnx", n_robots=N)
@@ -187,16 +187,16 @@ def test_the_runs_recorded_constants_are_exported_and_a_mismatch_is_refused(tmp_
 def test_shipped_resolves_policy_algo_n_and_says_when_absent(tmp_path, monkeypatch, one_torch_thread):
     monkeypatch.setattr(policies, "data_path", lambda name: tmp_path / name)
     with pytest.raises(ConfigError, match=r"no shipped cpo_bc policy for n_robots=2 .*policy_cpo_bc_n2\.pt is missing"):
-        export.load_net("shipped", 2)
+        onnx_export.load_net("shipped", 2)
     actor = bold_actor(2, seed=3)
     save_policy_file(tmp_path / "policy_cpo_n2.pt", actor, EnvConfig(n_robots=2))  # as ship_policies.py writes it
-    net, cfg, label = export.load_net("shipped:cpo", 2)
+    net, cfg, label = onnx_export.load_net("shipped:cpo", 2)
     assert cfg.n_robots == 2 and label == "shipped:policy_cpo_n2.pt"
-    obs = export.random_observations(cfg, 16)
+    obs = onnx_export.random_observations(cfg, 16)
     _, want = actor_actions(actor, obs, cfg.max_speed)
-    out = export.DeployablePolicy(net, cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
+    out = onnx_export.DeployablePolicy(net, cfg.max_speed)(torch.from_numpy(obs)).detach().numpy()
     np.testing.assert_allclose(out, want, rtol=0, atol=1e-6)
-    assert export.default_out("shipped:cpo", 2) == Path("policy_cpo_n2.onnx")
-    assert export.default_out("shipped", 2) == Path("policy_cpo_bc_n2.onnx")
+    assert onnx_export.default_out("shipped:cpo", 2) == Path("policy_cpo_n2.onnx")
+    assert onnx_export.default_out("shipped", 2) == Path("policy_cpo_bc_n2.onnx")
     with pytest.raises(SystemExit, match="connav_rl.export: checkpoint: no run directory or file at"):
         export.main([str(tmp_path / "missing")])

@@ -28,7 +28,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from connav_rl import configs, runlog
+from connav_rl import cli, runlog, schema
 from connav_rl.policy_file import read_policy_file
 from tests.rl.test_train import FPB, REPO, TINY, _env
 
@@ -63,14 +63,14 @@ def _die(marker: Path, point: str) -> None:
 
 def _install(point: str, n: int, marker: Path, scores: list[float]) -> None:
     """Wrap the trainer's functions: kill the process at the `n`-th `point`; fix validation scores."""
-    from connav_rl import train
+    from connav_rl import training
     from connav_rl.envs import ConnavEnv
     from connav_rl.objectives.cpo_update import CPOUpdate
 
     count: collections.Counter = collections.Counter()
     real_update, real_step, real_fit = CPOUpdate.step, ConnavEnv._step, torch.optim.LBFGS.step
     real_append, real_save, real_checkpoint = runlog.append_line, torch.save, runlog.save_checkpoint
-    real_validate = train.validate
+    real_validate = training.validate
 
     def update(self, *args, **kwargs):
         count["update"] += 1
@@ -115,7 +115,7 @@ def _install(point: str, n: int, marker: Path, scores: list[float]) -> None:
 
     def save_checkpoint(path, state):
         real_checkpoint(path, state)
-        if point == "best_policy" and Path(path).name == train.BEST_POLICY_FILE:
+        if point == "best_policy" and Path(path).name == training.BEST_POLICY_FILE:
             count["best"] += 1
             if count["best"] == n:
                 _die(marker, point)
@@ -124,11 +124,11 @@ def _install(point: str, n: int, marker: Path, scores: list[float]) -> None:
         metrics = real_validate(*args, **kwargs)
         count["validate"] += 1
         if scores:
-            metrics[train.SELECT_BY] = scores[count["validate"] - 1]
+            metrics[training.SELECT_BY] = scores[count["validate"] - 1]
         return metrics
 
     CPOUpdate.step, ConnavEnv._step, torch.optim.LBFGS.step = update, step, fit
-    runlog.append_line, torch.save, runlog.save_checkpoint, train.validate = (
+    runlog.append_line, torch.save, runlog.save_checkpoint, training.validate = (
         append_line, save, save_checkpoint, validate)
 
 
@@ -139,7 +139,7 @@ def _main(argv: list[str]) -> None:
     from connav_rl import train
 
     sys.argv = ["connav_rl.train", *train_args]
-    configs.cli(train.main)
+    cli.cli(train.main)
 
 
 # ----------------------------------------------------------------------------- the test
@@ -164,17 +164,17 @@ def _csv_steps(run_dir: Path) -> dict[str, list[int]]:
 
 def _evaluate_best(run_dir: Path) -> dict:
     """The validation metrics of ``policy_best.pt`` on the run's validation maps."""
-    from connav_rl import evaluate as ev
+    from connav_rl import policy_eval as ev
 
     return ev.run(OmegaConf.structured(ev.EvalConfig(checkpoint=str(run_dir / "policy_best.pt"), out=None,
-                                                     map_seed=configs.VALIDATION_SEED0, n_maps=3)))
+                                                     map_seed=schema.VALIDATION_SEED0, n_maps=3)))
 
 
 @pytest.mark.slow
 def test_a_run_killed_at_any_of_these_instants_resumes_with_nothing_lost_or_counted_twice(tmp_path):
     import math
 
-    from connav_rl import train
+    from connav_rl import training
 
     dirs = {name: tmp_path / name for name in SCENARIOS}
     procs = {}
@@ -219,9 +219,9 @@ def test_a_run_killed_at_any_of_these_instants_resumes_with_nothing_lost_or_coun
         assert [v for v in val if v["update"] <= done] == [v for v in val_then if v["update"] <= done], name
         score, best_frames = -math.inf, None
         for v in val:
-            assert v["best"] == (v[train.SELECT_BY] > score), (name, v)
+            assert v["best"] == (v[training.SELECT_BY] > score), (name, v)
             if v["best"]:
-                score, best_frames = v[train.SELECT_BY], v["frames"]
+                score, best_frames = v[training.SELECT_BY], v["frames"]
             assert v["best_frames"] == best_frames, (name, v)
         final = runlog.load_checkpoint(run_dir / "checkpoint.pt")
         assert (final["updates"], final["frames"]) == (UPDATES, UPDATES * FPB), name
@@ -235,7 +235,7 @@ def test_a_run_killed_at_any_of_these_instants_resumes_with_nothing_lost_or_coun
             assert all(torch.equal(best[k], kept[k]) for k in best), name
         else:  # the file plays the validation maps exactly as its row says
             report, row = _evaluate_best(run_dir), next(v for v in val if v["frames"] == best_frames)
-            for key in train.VALIDATION_METRICS:
+            for key in training.VALIDATION_METRICS:
                 assert (math.isnan(report[key]) if row[key] is None else row[key] == pytest.approx(report[key])), (
                     name, key)
         # the CSV logger: each step once per file
@@ -243,7 +243,7 @@ def test_a_run_killed_at_any_of_these_instants_resumes_with_nothing_lost_or_coun
         assert steps["cpo_n4_s0/scalars/frames.csv"] == [FPB * u for u in range(1, UPDATES + 1)], name
         for file, values in steps.items():
             assert values == sorted(set(values)) and values[-1] <= UPDATES * FPB, (name, file, values)
-        log = (run_dir / train.LOG_FILE).read_text()
+        log = (run_dir / training.LOG_FILE).read_text()
         assert "resumed from" in log and f"[{UPDATES * FPB}/{UPDATES * FPB} frames" in log, name
 
 

@@ -67,8 +67,8 @@ def test_curves_command_errors_are_one_line(tmp_path):
 
 
 def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path, capsys):
-    from connav_rl.evaluate import record_episode
     from connav_rl.policies import load_policy
+    from connav_rl.policy_eval import record_episode
 
     out = tmp_path / "fig5c.png"
     plots.main(["lambda2", "scripted", "expert", "--n-robots", "3", "--map-index", "2",
@@ -88,8 +88,8 @@ def test_lambda2_command_plots_two_policies_on_the_same_map(tmp_path, capsys):
 def test_gif_command_renders_one_episode(tmp_path):
     from PIL import Image
 
-    from connav_rl.evaluate import record_episode
     from connav_rl.policies import load_policy
+    from connav_rl.policy_eval import record_episode
 
     out = tmp_path / "ep.gif"
     plots.main(["gif", "scripted", "--n-robots", "3", "--map-seed", "777", "--max-cycles", "12",

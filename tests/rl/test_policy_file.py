@@ -18,8 +18,8 @@ from omegaconf import OmegaConf
 
 from connav_env.config import EnvConfig
 from connav_rl import policies, policy_file
-from connav_rl.configs import ConfigError
 from connav_rl.models import ModelConfig, make_actor, policy_net
+from connav_rl.schema import ConfigError
 
 N = 3
 

@@ -29,12 +29,12 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from connav_env.config import EnvConfig
-from connav_rl import configs, runlog
-from connav_rl import train as train_module
+from connav_rl import runlog, schema, training
 from connav_rl.expert import ExpertNet, save_expert
 from connav_rl.models import ModelConfig
 from connav_rl.policy_file import read_policy_file
-from connav_rl.train import _resume_state, episode_metrics
+from connav_rl.resume import _resume_state
+from connav_rl.training import episode_metrics
 
 REPO = Path(__file__).resolve().parents[2]
 FPB = 64
@@ -425,8 +425,8 @@ def test_plots_count_a_run_and_its_continuation_in_another_directory_once(tmp_pa
 
 
 def _compose(*overrides: str):
-    configs.register()
-    with initialize_config_dir(config_dir=configs.CONF_DIR, version_base="1.3"):
+    schema.register()
+    with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
         return compose("config", overrides=list(overrides))
 
 
@@ -463,18 +463,18 @@ def test_resume_drops_the_validation_rows_after_the_checkpoint(tmp_path):
     _resume_state(cfg, elsewhere / "metrics.jsonl")
     assert not (elsewhere / "validation.jsonl").exists()
     # the validation maps must match: a best score is only comparable on the same maps
-    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with validation="):
+    with pytest.raises(schema.ConfigError, match=r"^resume: the checkpoint was trained with validation="):
         _resume_state(_compose("algo=cpo", "validation.n_maps=50", f"resume={tmp_path}"), tmp_path / "m.jsonl")
     _resume_state(_compose("algo=cpo", "validation.every=10000", f"resume={tmp_path}"), tmp_path / "m.jsonl")
 
 
 def _scripted_validation(scores: list[float], seen: list[dict]):
-    """A stand-in for `train.validate`: returns `scores` in turn, recording the actor it saw."""
+    """A stand-in for `training.validate`: returns `scores` in turn, recording the actor it saw."""
     calls = iter(scores)
 
     def fake(actor, n_robots, validation, env_kwargs):
         seen.append({k: v.detach().clone() for k, v in actor.state_dict().items()})
-        return {k: next(calls) if k == train_module.SELECT_BY else 0.0 for k in train_module.VALIDATION_METRICS}
+        return {k: next(calls) if k == training.SELECT_BY else 0.0 for k in training.VALIDATION_METRICS}
 
     return fake
 
@@ -482,11 +482,11 @@ def _scripted_validation(scores: list[float], seen: list[dict]):
 def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_resume(
         tmp_path, expert_path, monkeypatch):
     seen: list[dict] = []
-    monkeypatch.setattr(train_module, "validate", _scripted_validation([0.2, 0.5, 0.5, 0.1, 0.4, 0.3], seen))
+    monkeypatch.setattr(training, "validate", _scripted_validation([0.2, 0.5, 0.5, 0.1, 0.4, 0.3], seen))
     base = ["algo=trpo_bc", f"expert={expert_path}", *TINY, f"validation.every={FPB}", "logger=none",
             "progress=false", "checkpoint_every=4"]
     run_dir = tmp_path / "run"
-    train_module.run(_compose(*base, "total_frames=256"), run_dir)
+    training.run(_compose(*base, "total_frames=256"), run_dir)
     best_file = read_policy_file(run_dir / "policy_best.pt")
     best = best_file["actor"]
     rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
@@ -499,7 +499,7 @@ def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_r
     assert all(torch.equal(final[k], seen[3][k]) for k in final)  # the last validation saw the final actor
     # resumed for 2 more updates: neither 0.4 nor 0.3 beats 0.5, so the restored file stays
     (run_dir / "policy_best.pt").unlink()  # the checkpoint restores it
-    train_module.run(_compose(*base, "total_frames=384", f"resume={run_dir}"), run_dir)
+    training.run(_compose(*base, "total_frames=384", f"resume={run_dir}"), run_dir)
     rows = [json.loads(x) for x in (run_dir / "validation.jsonl").read_text().splitlines()]
     assert [r["best"] for r in rows] == [True, True, False, False, False, False]
     restored = read_policy_file(run_dir / "policy_best.pt")
@@ -507,14 +507,14 @@ def test_policy_best_is_the_actor_of_the_first_highest_validation_and_survives_r
     assert all(torch.equal(best[k], seen[1][k]) for k in best)
     # the weights' frames and updates, and the validation that selected them, survive the resume
     assert (best_file["run"]["frames"], best_file["run"]["updates"]) == (128, 2)
-    assert best_file["provenance"] == {"best_validation": {train_module.SELECT_BY: 0.5, "frames": 128, "updates": 2}}
+    assert best_file["provenance"] == {"best_validation": {training.SELECT_BY: 0.5, "frames": 128, "updates": 2}}
     assert restored["provenance"] == best_file["provenance"]
     assert {k: v for k, v in restored["run"].items() if k != "config"} == {
         k: v for k, v in best_file["run"].items() if k != "config"}
 
 
 def test_validation_rows_match_the_evaluate_command_on_the_same_maps(tmp_path, expert_path):
-    from connav_rl import evaluate as ev
+    from connav_rl import policy_eval as ev
 
     run_dir = tmp_path / "run"
     _train(["algo=cpo_bc", f"expert={expert_path}", "total_frames=128", *TINY, "logger=none",
@@ -522,9 +522,9 @@ def test_validation_rows_match_the_evaluate_command_on_the_same_maps(tmp_path, e
     row = json.loads((run_dir / "validation.jsonl").read_text().splitlines()[-1])
     assert row["frames"] == 128
     report = ev.run(OmegaConf.structured(ev.EvalConfig(checkpoint=str(run_dir / "policy.pt"), out=None,
-                                                       map_seed=configs.VALIDATION_SEED0, n_maps=3)))
+                                                       map_seed=schema.VALIDATION_SEED0, n_maps=3)))
     assert report["max_cycles"] == 20  # the run's episode length
-    for key in train_module.VALIDATION_METRICS:
+    for key in training.VALIDATION_METRICS:
         if row[key] is None:  # NaN in strict JSON
             assert math.isnan(report[key]), key
         else:
@@ -536,7 +536,7 @@ def test_resume_accepts_a_checkpoint_older_than_a_new_option_at_its_default(tmp_
     del saved["algo"]["cost_gae_lambda"]  # a checkpoint written before the option existed
     runlog.save_checkpoint(tmp_path / "checkpoint.pt", {"updates": 1, "frames": 64, "config": saved})
     assert _resume_state(_compose("algo=cpo", f"resume={tmp_path}"), tmp_path / "m.jsonl")["updates"] == 1
-    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
+    with pytest.raises(schema.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
         _resume_state(_compose("algo=cpo", "algo.cost_gae_lambda=0.5", f"resume={tmp_path}"),
                       tmp_path / "m.jsonl")
 
@@ -545,12 +545,12 @@ def test_resume_rejects_another_task_or_a_missing_checkpoint(tmp_path):
     saved = OmegaConf.to_container(_compose("algo=cpo", "n_robots=3"), resolve=True)
     runlog.save_checkpoint(tmp_path / "checkpoint.pt", {"updates": 1, "frames": 64, "config": saved})
     metrics = tmp_path / "new.jsonl"
-    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with n_robots=3, "
+    with pytest.raises(schema.ConfigError, match=r"^resume: the checkpoint was trained with n_robots=3, "
                                                   r"this run has n_robots=4"):
         _resume_state(_compose("algo=cpo", f"resume={tmp_path}"), metrics)
-    with pytest.raises(configs.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
+    with pytest.raises(schema.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
         _resume_state(_compose("algo=trpo_bc", "n_robots=3", f"resume={tmp_path}"), metrics)
-    with pytest.raises(configs.ConfigError, match=r"^resume: no checkpoint at"):
+    with pytest.raises(schema.ConfigError, match=r"^resume: no checkpoint at"):
         _resume_state(_compose(f"resume={tmp_path / 'nothing'}"), metrics)
     assert not metrics.exists()
 
@@ -601,7 +601,7 @@ def test_built_wheel_runs_from_outside_the_repo(tmp_path):
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     env = _env(pythonpath=str(site))
-    where = subprocess.run([sys.executable, "-c", "import connav_rl.configs as c; print(c.__file__, c.CONF_DIR)"],
+    where = subprocess.run([sys.executable, "-c", "import connav_rl.schema as c; print(c.__file__, c.CONF_DIR)"],
                            cwd=cwd, env=env, capture_output=True, text=True, check=True).stdout.split()
     assert all(Path(p).is_relative_to(site) for p in where), where
     run_dir = cwd / "run"
@@ -649,8 +649,8 @@ BAD = {
     ("validation.map_seed=100099", r"^validation\.map_seed: the maps 100099\.\.100198 meet the test split"),
 ])
 def test_bad_validation_options_are_named(override, message):
-    with pytest.raises(configs.ConfigError, match=message):
-        configs.validate_train(_compose(override))
+    with pytest.raises(schema.ConfigError, match=message):
+        schema.validate_train(_compose(override))
 
 
 @pytest.mark.parametrize(("override", "message"), [
@@ -658,20 +658,20 @@ def test_bad_validation_options_are_named(override, message):
     ("algo.cost_terminal=stop", r"^algo\.cost_terminal must be continue or end"),
 ])
 def test_bad_constraint_options_are_named(override, message):
-    with pytest.raises(configs.ConfigError, match=message):
-        configs.validate_train(_compose(override))
+    with pytest.raises(schema.ConfigError, match=message):
+        schema.validate_train(_compose(override))
 
 
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false")
-    _, loss, update, _ = train_module.build(cfg)
+    _, loss, update, _ = training.build(cfg)
     assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("episode", "end", False)
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=128")
-    _, loss, update, _ = train_module.build(cfg)
+    _, loss, update, _ = training.build(cfg)
     assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("step", "continue", True)
-    row = train_module.run(cfg, tmp_path / "run")
+    row = training.run(cfg, tmp_path / "run")
     assert row["frames"] == 128 and 0.0 <= row["train/J_c"] <= 1.0  # per step: a fraction
     for key in ("train/r_dual", "train/s_dual", "train/action_speed", "train/expert_speed",
                 "train/predicted_cost_change", "train/predicted_kl", "train/cpo_case"):
@@ -687,7 +687,7 @@ def test_scripted_teacher_labels_the_batch_with_the_go_to_goal_controller(tmp_pa
 
     cfg = _compose("algo=trpo_bc", "expert=scripted", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=64")
-    env, _, _, teacher = train_module.build(cfg)
+    env, _, _, teacher = training.build(cfg)
     assert isinstance(teacher, ScriptedTeacher)
     seen = []
     real_step = CPOUpdate.step
@@ -697,7 +697,7 @@ def test_scripted_teacher_labels_the_batch_with_the_go_to_goal_controller(tmp_pa
         return real_step(self, batch, *args, **kwargs)
 
     monkeypatch.setattr(CPOUpdate, "step", spy)
-    train_module.run(cfg, tmp_path / "run")
+    training.run(cfg, tmp_path / "run")
     (batch,) = seen
     obs = batch.get(("agents", "observation")).numpy()
     expected = go_to_goal(obs, env.cfg)  # the controller on the team's raw observations
@@ -715,14 +715,14 @@ def test_the_final_policy_is_written_atomically(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runlog, "save_checkpoint", spy)
     cfg = _compose("algo=cpo", *TINY, "validation.every=0", "logger=none", "progress=false", "total_frames=64")
-    train_module.run(cfg, tmp_path / "run")
+    training.run(cfg, tmp_path / "run")
     assert "policy.pt" in written  # through save_checkpoint: a temporary file renamed over the old one
     assert sorted(p.name for p in (tmp_path / "run").glob("*.tmp")) == []
 
 
 def test_validation_ranges_beside_the_test_split_pass():
-    configs.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
-    configs.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))
+    schema.validate_train(_compose("validation.map_seed=99900"))  # 99900..99999
+    schema.validate_train(_compose("validation.map_seed=100100", "validation.every=0"))
 
 
 def test_bad_configs_fail_at_start_in_one_line(tmp_path):
@@ -781,7 +781,7 @@ def test_collecting_ahead_while_the_critics_fit_gives_the_same_run(tmp_path, exp
     for ahead in (False, True):
         cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
                        "progress=false", f"total_frames={3 * FPB}", f"collect_ahead={str(ahead).lower()}")
-        train_module.run(cfg, tmp_path / f"run_{ahead}")
+        training.run(cfg, tmp_path / f"run_{ahead}")
         lines = (tmp_path / f"run_{ahead}" / "metrics.jsonl").read_text().splitlines()
         rows[ahead] = [json.loads(line) for line in lines]
     assert len(rows[True]) == 3 and all(r["time_collect"] > 0 for r in rows[True])

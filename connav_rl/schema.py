@@ -1,25 +1,21 @@
-"""Typed (structured) Hydra configs of the entry points.
+"""The typed (structured) Hydra schema of the training entry points, and its range checks.
 
 Each entry point's YAML in ``conf/`` extends one of these dataclasses (registered in
-Hydra's `ConfigStore` as ``*_schema``; the ``algo`` and ``logger`` group files merge into
-the typed ``algo`` and ``logger`` fields), so an unknown key or a value of the wrong type
-fails at start, before any work is done. Range checks that a type cannot express live in
-the ``validate_*`` functions and raise `ConfigError` naming the option. `cli` runs a
-``@hydra.main`` function so that every config error, Hydra's or ours, is one line on
-stderr and exit status 1.
+Hydra's `ConfigStore` as ``*_schema`` by `register`; the ``algo`` and ``logger`` group
+files merge into the typed ``algo`` and ``logger`` fields), so an unknown key or a value of
+the wrong type fails at start, before any work is done. Range checks that a type cannot
+express live in the ``validate_*`` functions and raise `ConfigError` naming the option.
+`register` also installs the resolvers of ``conf/config.yaml`` that keep a resumed run in
+its own directory. The evaluation's schema is `connav_rl.policy_eval.EvalConfig`; the
+command-line plumbing that turns every config error into one line is `connav_rl.cli`.
 """
 
 from __future__ import annotations
 
-import os
-import sys
-from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
-from hydra.errors import HydraException, MissingConfigException
-from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
 from connav_rl.objectives.cpo import CPOLossConfig
 from connav_rl.objectives.cpo_update import CPOUpdateConfig
@@ -154,7 +150,7 @@ class TrainConfig:
     Frames count team timesteps (one step of the whole team), the paper's unit. ``seed``
     is in ``[0, 2**32)``; ``progress`` is ``auto`` (a bar on a terminal), ``bar`` or
     ``lines`` (``false`` reads as ``lines``); ``resume`` names a run directory or a
-    ``checkpoint.pt`` (see `connav_rl.train` for what a resumed run may change).
+    ``checkpoint.pt`` (see `connav_rl.resume` for what a resumed run may change).
     ``collect_ahead`` collects the next batch in a second thread while the critics are
     fitted (the policy has already stepped, so it is the same on-policy batch: a run is the
     same either way, only faster when a core is free).
@@ -319,66 +315,3 @@ def register() -> None:
     cs.store(name="train_schema", node=TrainConfig)
     OmegaConf.register_new_resolver("connav_run_dir", resume_run_dir, replace=True)
     OmegaConf.register_new_resolver("connav_hydra_subdir", resume_output_subdir, replace=True)
-
-
-def describe_error(err: BaseException) -> str:
-    """One line for a config error raised by Hydra or OmegaConf while composing a config.
-
-    Args:
-        err: a `HydraException` or `OmegaConfBaseException` (the cause is read when Hydra
-            wraps an OmegaConf error).
-
-    Returns:
-        The option and what is wrong with it, e.g. ``n_robots: Value 'abc' of type 'str'
-        could not be converted to Integer``.
-    """
-    if isinstance(err, MissingConfigException) and err.missing_cfg_file and err.options:
-        group, _, name = err.missing_cfg_file.rpartition("/")
-        if group:
-            return f"{group}={name}: no such option; choose one of {', '.join(sorted(err.options))}"
-    cause = err if isinstance(err, OmegaConfBaseException) else err.__cause__
-    if isinstance(cause, OmegaConfBaseException):
-        key = cause.full_key or getattr(cause, "key", "") or "?"
-        msg = (cause.msg or str(cause)).strip().splitlines()[0]
-        if isinstance(cause, (ConfigKeyError, ConfigAttributeError)):
-            return f"unknown option {key} ({msg})"
-        return f"{key}: {msg}"
-    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
-    return "; ".join(lines[:2]) or type(err).__name__
-
-
-def run_job(run: Callable, cfg) -> None:
-    """Run ``run(cfg, <the Hydra job's output dir>)``; a `ConfigError` exits with one line.
-
-    The error is caught inside the job: raised out of it, Hydra would first print its own
-    "Error executing job" line.
-    """
-    from hydra.core.hydra_config import HydraConfig
-
-    try:
-        run(cfg, HydraConfig.get().runtime.output_dir)
-    except ConfigError as err:
-        sys.exit(f"error: {err}")
-
-
-def cli(main: Callable[[], None]) -> None:
-    """Run a ``@hydra.main`` function with every config error reported in one line.
-
-    Hydra prints its composition errors (unknown group option, unknown key, wrong type)
-    over several lines; with ``HYDRA_FULL_ERROR`` set it raises them instead, and they are
-    turned into ``error: <option>: <problem>`` on stderr and exit status 1. A user who
-    sets ``HYDRA_FULL_ERROR`` gets Hydra's full report untouched.
-
-    Args:
-        main: the decorated entry point (called without arguments).
-    """
-    if os.environ.get("HYDRA_FULL_ERROR"):
-        main()
-        return
-    os.environ["HYDRA_FULL_ERROR"] = "1"
-    try:
-        main()
-    except (HydraException, OmegaConfBaseException) as err:
-        sys.exit(f"error: {describe_error(err)}")
-    finally:
-        os.environ.pop("HYDRA_FULL_ERROR", None)

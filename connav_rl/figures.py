@@ -7,6 +7,7 @@ bands come from `connav_rl.reporting`.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -122,7 +123,10 @@ def _figure():
 
 
 def _save(fig, out: str | Path) -> Path:
+    """Write ``fig`` to ``out`` atomically (a temporary file beside it, then a rename)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    tmp = out.with_name(out.name + ".tmp")
+    fig.savefig(tmp, format=out.suffix.lstrip(".") or None)
+    os.replace(tmp, out)
     return out

@@ -56,6 +56,7 @@ from connav_rl.reporting import (
     replace_between_markers,
     table_block,
 )
+from connav_rl.runlog import write_atomic
 
 
 class _Parser(argparse.ArgumentParser):
@@ -226,11 +227,10 @@ def _cmd_table(args) -> str:
         path = Path(args.into)
         if not path.is_file():
             raise PlotError(f"--into: no such file {path}")
-        path.write_text(replace_between_markers(path.read_text(), block, args.marker))
+        write_atomic(path, replace_between_markers(path.read_text(), block, args.marker))
         print(f"updated the table in {path}")
     elif args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(block)
+        write_atomic(args.out, block)
         print(f"wrote {args.out}")
     else:
         print(block, end="")

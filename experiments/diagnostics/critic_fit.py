@@ -12,7 +12,9 @@ Eq. (11) targets come from `CPOLoss.compute_advantages` with the run's critics. 
 * one row per recipe ``(L-BFGS iterations, batches fitted on)``: a copy of the run's critic
   (a warm start, as in training) fitted by `CPOUpdate.fit_critic` on the first ``k`` batches
   pooled, with its EV on those batches (``ev_fit``) and on the held-out ones (``ev_held_out``).
-  ``(20, 1)`` is what one training update does.
+  ``(20, 1)`` is what one training update does. Each recipe row also holds ``forwards``
+  (critic forward passes of the fit, one per L-BFGS closure evaluation plus the final loss)
+  and ``fit_s`` (its seconds).
 """
 
 from __future__ import annotations
@@ -20,12 +22,13 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import time
 from pathlib import Path
 
 OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
 """Where the JSON goes: the data stay under ``results/``, the scripts are under ``experiments/``."""
 
-RECIPES = ((20, 1), (20, 4), (100, 1), (100, 4), (100, 6))
+RECIPES = ((3, 1), (5, 1), (10, 1), (20, 1), (20, 4), (100, 1), (100, 4), (100, 6))
 
 
 def explained_variance(value, target) -> float:
@@ -69,10 +72,16 @@ def main() -> None:
             fitted = copy.deepcopy(critic)
             data = torch.cat(fit_pool[:k], 0)
             update.critic_iters = iters
+            forwards = []
+            hook = fitted.register_forward_hook(lambda *_, calls=forwards: calls.append(1))
+            start = time.perf_counter()
             update.fit_critic(fitted, vkey, data.get(tkey), data)
+            fit_s = time.perf_counter() - start
+            hook.remove()
             with torch.no_grad():
                 rows.append({
                     "critic": name, "recipe": f"({iters}, {k})", "iters": iters, "batches": k,
+                    "forwards": len(forwards), "fit_s": fit_s,
                     "ev_fit": explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
                     "ev_held_out": explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
             print(json.dumps(rows[-1]), flush=True)

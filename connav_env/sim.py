@@ -374,14 +374,22 @@ def _goal_distance(pos, b, i, gx, gy):
 
 
 @njit(cache=True)
-def _env_update(k, b, move, actions, pos, vel, t, map_id, segments, n_segments, circles,
-                n_circles, goals, params, layout, cos_b, sin_b, lidar, collided, in_goal,
-                connected, adj_mask, parent, obs, reward, cost, terminated, truncated):
+def _env_update(k, b, move, actions, state, maps, consts, out):
     """Step (``move``) or only sense env b, writing per-call outputs at row k.
 
-    ``parent`` ``[B, N]`` int64 is union-find scratch; while stepping, ``reward[k]`` holds
-    the distances to the goal before the move until the rewards overwrite them.
+    The arrays come in four tuples (`Simulator._run` builds them): ``state`` = (pos, vel,
+    t, map_id, lidar, collided, in_goal, connected, adj_mask, parent), the simulator's
+    per-env state, updated in place; ``maps`` = (segments, n_segments, circles, n_circles,
+    goals) of the `MapSet`; ``consts`` = (params, layout, cos_b, sin_b), the constants and
+    the lidar's beam table; ``out`` = (obs, reward, cost, terminated, truncated), the
+    per-call outputs. ``parent`` ``[B, N]`` int64 is union-find scratch; while stepping,
+    ``reward[k]`` holds the distances to the goal before the move until the rewards
+    overwrite them.
     """
+    pos, vel, t, map_id, lidar, collided, in_goal, connected, adj_mask, parent = state
+    segments, n_segments, circles, n_circles, goals = maps
+    params, layout, cos_b, sin_b = consts
+    obs, reward, cost, terminated, truncated = out
     r_r, v_max, dt, r_c, rng = params[0], params[1], params[2], params[3], params[4]
     g_tol, r_goal, r_coll, w_goal = params[5], params[6], params[7], params[8]
     max_cycles = params[9]
@@ -426,25 +434,15 @@ def _env_update(k, b, move, actions, pos, vel, t, map_id, segments, n_segments, 
 
 
 @njit(cache=True, nogil=True)
-def _run_serial(env_ids, move, actions, pos, vel, t, map_id, segments, n_segments, circles,
-                n_circles, goals, params, layout, cos_b, sin_b, lidar, collided, in_goal,
-                connected, adj_mask, parent, obs, reward, cost, terminated, truncated):
+def _run_serial(env_ids, move, actions, state, maps, consts, out):
     for k in range(env_ids.shape[0]):
-        _env_update(k, env_ids[k], move, actions, pos, vel, t, map_id, segments, n_segments,
-                    circles, n_circles, goals, params, layout, cos_b, sin_b, lidar, collided,
-                    in_goal, connected, adj_mask, parent, obs, reward, cost, terminated,
-                    truncated)
+        _env_update(k, env_ids[k], move, actions, state, maps, consts, out)
 
 
 @njit(cache=True, parallel=True)
-def _run_parallel(env_ids, move, actions, pos, vel, t, map_id, segments, n_segments, circles,
-                  n_circles, goals, params, layout, cos_b, sin_b, lidar, collided, in_goal,
-                  connected, adj_mask, parent, obs, reward, cost, terminated, truncated):
+def _run_parallel(env_ids, move, actions, state, maps, consts, out):
     for k in prange(env_ids.shape[0]):
-        _env_update(k, env_ids[k], move, actions, pos, vel, t, map_id, segments, n_segments,
-                    circles, n_circles, goals, params, layout, cos_b, sin_b, lidar, collided,
-                    in_goal, connected, adj_mask, parent, obs, reward, cost, terminated,
-                    truncated)
+        _env_update(k, env_ids[k], move, actions, state, maps, consts, out)
 
 
 # ----------------------------------------------------------------------------------------
@@ -633,10 +631,10 @@ class Simulator:
         driver = self._driver(ids.shape[0], timed)
         kernel = _run_parallel if driver else _run_serial
         start = time.perf_counter()
-        kernel(ids, move, actions, self.pos, self.vel, self.t, self.map_id, *self._maps,
-               self._params, self._layout, self._cos, self._sin, self.lidar, self.collided,
-               self.in_goal, self.connected, self.adj_mask, self._parent, obs, reward, cost,
-               terminated, truncated)
+        state = (self.pos, self.vel, self.t, self.map_id, self.lidar, self.collided, self.in_goal,
+                 self.connected, self.adj_mask, self._parent)
+        consts = (self._params, self._layout, self._cos, self._sin)
+        kernel(ids, move, actions, state, self._maps, consts, (obs, reward, cost, terminated, truncated))
         if timed:
             self._choice.record(driver, time.perf_counter() - start)
 

@@ -31,11 +31,6 @@ OUT_DIR = Path(__file__).resolve().parents[2] / "results" / "diagnostics"
 RECIPES = ((3, 1), (5, 1), (10, 1), (20, 1), (20, 4), (100, 1), (100, 4), (100, 6))
 
 
-def explained_variance(value, target) -> float:
-    """``1 - Var(target - value) / Var(target)`` over all entries."""
-    return float(1 - (target - value).var() / target.var())
-
-
 def main() -> None:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -43,19 +38,15 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=8)
     parser.add_argument("--held-out", type=int, default=2)
     args = parser.parse_args()
-    from trained_run import load_run  # this directory is on sys.path
+    from trained_run import explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4242)
     import torch
-    from torchrl.collectors import Collector
 
     from connav_rl.objectives.cpo import CONNAV_KEYS
-    fpb = cfg.algo.frames_per_batch
-    collector = Collector(env, loss.actor_network, frames_per_batch=fpb, total_frames=fpb * args.batches,
-                          auto_register_policy_transforms=False)
-    batches = [loss.compute_advantages(b).clone() for b in collector]
-    collector.shutdown()
+
+    batches = fresh_batches(cfg, env, loss, args.batches)
     fit_pool, held = batches[:-args.held_out], torch.cat(batches[-args.held_out:], 0)
     critics = {"value": (loss.critic_network, CONNAV_KEYS["value"], CONNAV_KEYS["value_target"]),
                "cost_value": (loss.cost_critic_network, CONNAV_KEYS["cost_value"],

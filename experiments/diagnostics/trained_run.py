@@ -38,3 +38,25 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
     env, loss, update, expert = build(cfg)
     loss.load_state_dict(runlog.load_checkpoint(run / "checkpoint.pt")["loss"])
     return cfg, env, loss, update, expert
+
+
+def fresh_batches(cfg, env, loss, n_batches: int) -> list:
+    """``n_batches`` batches of the run's policy (its ``frames_per_batch`` each), with targets.
+
+    Returns:
+        TensorDicts ``[num_envs, T]`` with advantages and the Eq. (11) targets of both critics
+        (`CPOLoss.compute_advantages` with the run's critics).
+    """
+    from torchrl.collectors import Collector
+
+    fpb = cfg.algo.frames_per_batch
+    collector = Collector(env, loss.actor_network, frames_per_batch=fpb, total_frames=fpb * n_batches,
+                          auto_register_policy_transforms=False)
+    batches = [loss.compute_advantages(b).clone() for b in collector]
+    collector.shutdown()
+    return batches
+
+
+def explained_variance(prediction, target) -> float:
+    """``1 - Var(target - prediction) / Var(target)`` over all entries."""
+    return float(1 - (target - prediction).var() / target.var())

@@ -34,11 +34,6 @@ ADAM_LRS = (1e-3, 3e-4)
 ADAM_EPOCHS = (10, 50, 100)
 
 
-def explained_variance(prediction, target) -> float:
-    """``1 - Var(target - prediction) / Var(target)`` over all entries."""
-    return float(1 - (target - prediction).var() / target.var())
-
-
 def features(obs, layout):
     """``[..., D]`` observations -> ``[..., F]`` features of the ``linear features`` row."""
     import torch
@@ -56,21 +51,16 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--held-out", type=int, default=2)
     args = parser.parse_args()
-    from trained_run import load_run  # this directory is on sys.path
+    from trained_run import explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4242)
     import torch
-    from torchrl.collectors import Collector
 
     from connav_env.config import obs_layout
     from connav_rl.objectives.cpo import CONNAV_KEYS
 
-    fpb = cfg.algo.frames_per_batch
-    collector = Collector(env, loss.actor_network, frames_per_batch=fpb, total_frames=fpb * args.batches,
-                          auto_register_policy_transforms=False)
-    batches = [loss.compute_advantages(b).clone() for b in collector]
-    collector.shutdown()
+    batches = fresh_batches(cfg, env, loss, args.batches)
     n_fit = sum(b.shape[0] for b in batches[:-args.held_out])
     td = torch.cat(batches, 0)
     fit, held = td[:n_fit], td[n_fit:]

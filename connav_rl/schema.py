@@ -17,6 +17,7 @@ from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
 
+from connav_rl.bc_pretrain import BCPretrainConfig
 from connav_rl.objectives.cpo import CPOLossConfig
 from connav_rl.objectives.cpo_update import CPOUpdateConfig
 
@@ -94,10 +95,13 @@ class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
     Attributes:
         name: the algorithm's name (set by the ``algo`` group's file).
         frames_per_batch: N_batch, team timesteps per update.
+        bc_pretrain: the DAgger warm start of the actor before the first update
+            (`connav_rl.bc_pretrain`; ``rounds=0``, the paper's Algorithm 1, turns it off).
     """
 
     name: str = "cpo_bc"
     frames_per_batch: int = 2048
+    bc_pretrain: BCPretrainConfig = field(default_factory=BCPretrainConfig)
 
 
 def validate_algo(algo) -> None:
@@ -198,6 +202,19 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"algo.frames_per_batch must be a positive multiple of num_envs "
                           f"({cfg.num_envs}), got {algo.frames_per_batch}")
     validate_algo(algo)
+    _check_keys(algo.bc_pretrain, BCPretrainConfig, "algo.bc_pretrain.")
+    pre = BCPretrainConfig(**{f.name: algo.bc_pretrain[f.name] for f in fields(BCPretrainConfig)})
+    try:
+        pre.validate(prefix="algo.bc_pretrain.")
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    if pre.rounds and algo.lambda_e <= 0:
+        raise ConfigError(f"algo.bc_pretrain.rounds={pre.rounds} needs the BC expert, which "
+                          f"algo {algo.name} (lambda_e = {algo.lambda_e}) does not load; set "
+                          f"algo.bc_pretrain.rounds=0")
+    if pre.frames % cfg.num_envs:
+        raise ConfigError(f"algo.bc_pretrain.frames must be a multiple of num_envs "
+                          f"({cfg.num_envs}), got {pre.frames}")
     if cfg.env.split not in ("train", "test", "random"):
         raise ConfigError(f"env.split must be train, test or random, got {cfg.env.split!r}")
     if cfg.env.max_cycles <= 0:

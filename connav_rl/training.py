@@ -146,6 +146,25 @@ VALIDATION_METRICS = ("success_rate", "connectivity_rate", "connected_success_ra
 """Metrics of `connav_env.evaluation.evaluate` kept in a validation row."""
 
 
+PRETRAIN_FILE = "bc_pretrain.json"
+"""The run directory's record of the DAgger warm start (`connav_rl.bc_pretrain.pretrain`'s rounds)."""
+
+
+def pretrain_run(cfg: DictConfig, env, actor, expert, path: Path, log_file: Path) -> list[dict]:
+    """The DAgger warm start of a fresh run (``algo.bc_pretrain``); its rounds go to `path` and the log.
+
+    Its team timesteps (``rounds x frames``) are not counted in the run's ``frames``.
+    """
+    from connav_rl import runlog
+    from connav_rl.bc_pretrain import BCPretrainConfig, pretrain
+
+    config = BCPretrainConfig(**OmegaConf.to_container(cfg.algo.bc_pretrain))
+    records = pretrain(actor, expert, env, config, say=lambda line: runlog.say(line, log_file))
+    runlog.write_atomic(path, json.dumps({"config": dataclasses.asdict(config), "rounds": records},
+                                         indent=1) + "\n")
+    return records
+
+
 def _collect_into(batches, into: dict) -> None:
     """``into["batch"]``: the collector's next batch (None at the end), ``into["time"]`` its seconds.
 
@@ -250,7 +269,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             (run_dir / BEST_POLICY_FILE).unlink()  # written after the checkpoint, or by another run
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
-        for path in (metrics_path, validation_path, run_dir / BEST_POLICY_FILE):
+        for path in (metrics_path, validation_path, run_dir / BEST_POLICY_FILE, run_dir / PRETRAIN_FILE):
             if path.exists():
                 path.unlink()  # a re-run in the same directory starts fresh files
         runlog.keep_csv_scalars(run_dir / "csv", run_dir / "csv", -1)  # and fresh CSV logs
@@ -287,6 +306,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         runlog.append_row(validation_path, row_v)
         runlog.log_metrics(logger, {f"val/{k}": v for k, v in metrics.items()}, frames)
 
+    if state is None and cfg.algo.bc_pretrain.rounds:
+        pretrain_run(cfg, env, loss.actor_network, expert, run_dir / PRETRAIN_FILE, log_file)
     n_batch = cfg.algo.frames_per_batch
     remaining = max(cfg.total_frames - frames, 0)
     progress = runlog.Progress(cfg.total_frames, frames, cfg.progress, log_file=log_file)

@@ -205,6 +205,19 @@ def _reduce_to(x: torch.Tensor, shape: torch.Size) -> torch.Tensor:
     return x
 
 
+def bc_error(expert: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """Eq. (9) per sample: ``||pi_E(o~) - pi_theta(o)||^2`` (J_BC is its mean over the samples).
+
+    Args:
+        expert: ``[*, 2]`` expert actions pi_E(o~).
+        action: ``[*, 2]`` the student's deterministic actions.
+
+    Returns:
+        ``[*]`` squared distances.
+    """
+    return (expert - action).pow(2).sum(-1)
+
+
 def deterministic_action(dist: D.Distribution) -> torch.Tensor:
     """The policy's deterministic action: TorchRL's ``deterministic_sample``, else the mean."""
     sample = getattr(dist, "deterministic_sample", None)
@@ -666,8 +679,7 @@ class CPOLoss(LossModule):
         n = batch.n_samples
         out = {"surrogate": (ratio * batch.adv[rows]).sum() / n}  # mean_i rho_i A_i
         if self.config.lambda_e > 0:
-            diff = batch.expert[rows] - deterministic_action(dist)
-            out["bc"] = diff.pow(2).sum(-1).sum() / n  # Eq. (9): mean ||pi_E(o~) - pi_theta(o)||^2
+            out["bc"] = bc_error(batch.expert[rows], deterministic_action(dist)).sum() / n  # Eq. (9)
         else:
             out["bc"] = torch.zeros((), dtype=out["surrogate"].dtype)
         out["objective"] = out["surrogate"] - self.bc_weight() * out["bc"]  # Eq. (10)

@@ -13,7 +13,9 @@ The run directory (``runs/<algo>_n<N>_s<seed>/<time>`` or a multirun subdir) hol
 episode reward and cost, success / connectivity rates, travel time, KL, CPO case, BC
 loss, timesteps per second; ``train/J_c`` is the batch estimate of the constraint value
 that the CPO step used), ``checkpoint.pt`` and ``policy.pt`` (the final actor as a policy
-file, `connav_rl.policy_file`: weights, env constants, model sizes and the run's config).
+file, `connav_rl.policy_file`: weights, env constants, model sizes and the run's config),
+and with ``algo.bc_pretrain.rounds > 0`` ``bc_pretrain.json`` (the warm start's rounds,
+`connav_rl.bc_pretrain.pretrain`).
 
 Per update, the constraint's log (``train/*``): ``J_c`` (in the units of
 ``algo.cost_units``; the limit d is ``algo.cost_limit``), ``constraint_violation`` (c),

@@ -59,6 +59,11 @@ SCRIPTED_DIR ?= results/runs_scripted
 SCRIPTED_RUNS := $(patsubst $(SCRIPTED_DIR)/%/policy.pt,%,$(wildcard $(SCRIPTED_DIR)/*/policy.pt))
 SCRIPTED_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/%.json)
 SCRIPTED_BEST_EVALS := $(SCRIPTED_RUNS:%=$(EVAL_DIR)/scripted_teacher/best/%.json)
+# the experimental runs with the DAgger warm start (algo.bc_pretrain, experiments/sweep_jobs_bc_pretrain.txt)
+WARM_DIR ?= results/runs_bc_pretrain
+WARM_RUNS := $(patsubst $(WARM_DIR)/%/policy.pt,%,$(wildcard $(WARM_DIR)/*/policy.pt))
+WARM_EVALS := $(WARM_RUNS:%=$(EVAL_DIR)/bc_pretrain/%.json)
+WARM_TABLE_EVALS := $(sort $(WARM_EVALS) $(wildcard $(EVAL_DIR)/bc_pretrain/*.json))
 VALIDATION_RUNS := $(filter $(RUNS:%=$(RUNS_DIR)/%/validation.jsonl),$(wildcard $(RUNS_DIR)/*_n$(CURVES_N)_s*/validation.jsonl))
 REF_EVALS := $(foreach p,scripted expert lambda2,$(foreach n,3 4 5,$(EVAL_DIR)/reference/$(p)_n$(n).json))
 EVAL_DEPS := $(wildcard connav_env/*.py connav_env/maps/*.py) connav_rl/evaluate.py connav_rl/policy_eval.py connav_rl/policies.py connav_rl/models.py
@@ -81,10 +86,13 @@ $(SCRIPTED_EVALS): $(EVAL_DIR)/scripted_teacher/%.json: $(SCRIPTED_DIR)/%/policy
 $(SCRIPTED_BEST_EVALS): $(EVAL_DIR)/scripted_teacher/best/%.json: $(SCRIPTED_DIR)/%/policy_best.pt $(EVAL_DEPS) | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(SCRIPTED_DIR)/$*/policy_best.pt out=$@
 
+$(WARM_EVALS): $(EVAL_DIR)/bc_pretrain/%.json: $(WARM_DIR)/%/policy.pt $(EVAL_DEPS) | $(BIN)/python
+	$(BIN)/python -m connav_rl.evaluate checkpoint=$(WARM_DIR)/$* out=$@
+
 $(EVAL_DIR)/reference/%.json: $(EVAL_DEPS) connav_rl/data/expert.pt | $(BIN)/python
 	$(BIN)/python -m connav_rl.evaluate checkpoint=$(firstword $(subst _n, ,$*)) n_robots=$(lastword $(subst _n, ,$*)) out=$@
 
-results: install $(RUN_EVALS) $(BEST_EVALS) $(SCRIPTED_EVALS) $(SCRIPTED_BEST_EVALS) $(REF_EVALS) ## evaluate results/runs/*; tables, Fig. 5a-c, GIF (docs/RESULTS.md)
+results: install $(RUN_EVALS) $(BEST_EVALS) $(SCRIPTED_EVALS) $(SCRIPTED_BEST_EVALS) $(WARM_EVALS) $(REF_EVALS) ## evaluate results/runs/*; tables, Fig. 5a-c, GIF (docs/RESULTS.md)
 	$(BIN)/python -m connav_rl.plots table $(TABLE_EVALS) $(REF_EVALS) --into $(RESULTS_MD)
 ifneq ($(BEST_TABLE_EVALS),)
 	$(BIN)/python -m connav_rl.plots table $(BEST_TABLE_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-best \
@@ -96,6 +104,14 @@ ifneq ($(SCRIPTED_EVALS),)
 	$(BIN)/python -m connav_rl.plots table $(SCRIPTED_BEST_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-scripted-best \
 	    --caption "Experimental, not the paper's method: BC towards the scripted go-to-goal controller (expert=scripted); each run's policy_best.pt."
 	$(BIN)/python -m connav_rl.plots validation $(SCRIPTED_RUNS:%=$(SCRIPTED_DIR)/%) --n-robots $(CURVES_N) --out $(FIG_DIR)/validation_scripted_n$(CURVES_N).png
+endif
+ifneq ($(WARM_TABLE_EVALS),)
+	$(BIN)/python -m connav_rl.plots table $(WARM_TABLE_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-bc-pretrain \
+	    --caption "Experimental, not the paper's method: the DAgger warm start of the actor (algo.bc_pretrain.rounds=4); each run's last policy.pt."
+endif
+ifneq ($(wildcard $(WARM_DIR)/*_n$(CURVES_N)_s*/validation.jsonl),)
+	$(BIN)/python -m connav_rl.plots validation $(dir $(wildcard $(WARM_DIR)/*_n$(CURVES_N)_s*/validation.jsonl)) --out $(FIG_DIR)/validation_bc_pretrain_n$(CURVES_N).png
+	$(BIN)/python -m connav_rl.plots curves $(WARM_DIR) --n-robots $(CURVES_N) --out-reward $(FIG_DIR)/fig5a_reward_bc_pretrain.png --out-cost $(FIG_DIR)/fig5b_constraint_bc_pretrain.png
 endif
 ifneq ($(VALIDATION_RUNS),)
 	$(BIN)/python -m connav_rl.plots validation $(dir $(VALIDATION_RUNS)) --out $(FIG_DIR)/validation_n$(CURVES_N).png

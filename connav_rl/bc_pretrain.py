@@ -14,7 +14,7 @@ and Bagnell, AISTATS 2011):
   is fitted to all of it by Adam on Eq. (9)'s squared error, `bc_error`.
 
 The log std is untouched, and so are the critics: the CPO+BC training that follows is
-Algorithm 1 from a warm actor. Off by default (``algo.bc_pretrain_rounds=0``); the
+Algorithm 1 from a warm actor. Off by default (``algo.bc_pretrain.rounds=0``); the
 measurement behind it is ``docs/DECISIONS.md``, section 11.
 """
 
@@ -35,7 +35,7 @@ ACTION_KEY = ("agents", "action")
 
 @dataclass
 class BCPretrainConfig:
-    """Settings of `pretrain` (the ``algo.bc_pretrain_*`` options).
+    """Settings of `pretrain` (the ``algo.bc_pretrain.*`` options).
 
     Attributes:
         rounds: DAgger rounds (0: no warm start, the paper's Algorithm 1).

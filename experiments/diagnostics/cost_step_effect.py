@@ -1,8 +1,10 @@
 """Does a CPO cost step lower the cost it predicts? Predicted against measured J_c of one step.
 
 Usage (repository root): ``python experiments/diagnostics/cost_step_effect.py results/runs/cpo_bc_n3_s0
-[--batches 6] [--pool K] [--subspace all|trunk|head]`` writes
-``results/diagnostics/effect_<run name>[_pool<K>][_<subspace>].json`` and prints a summary.
+[--batches 6] [--pool K] [--subspace all|trunk|head] [--cost-gae-lambda L] [--tag T]`` writes
+``results/diagnostics/effect_[<T>_]<run name>[_pool<K>][_<subspace>][_clam<L>].json`` and prints a
+summary. ``--cost-gae-lambda`` computes the cost advantages with GAE(L) instead of the run's
+estimator (the run's critics either way).
 
 From one fresh 2048-step batch of the run's final policy (training maps, the run's config,
 its critics and advantage estimator) it builds g, b and the Fisher exactly as an update does
@@ -42,11 +44,15 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--pool", type=int, default=1, help="batches whose g and b are averaged")
     parser.add_argument("--subspace", choices=("all", "trunk", "head"), default="all")
+    parser.add_argument("--cost-gae-lambda", type=float, default=None)
+    parser.add_argument("--tag", default="", help="prefix of the run name in the output file")
     args = parser.parse_args()
     from trained_run import load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, expert = load_run(run, 777)
+    if args.cost_gae_lambda is not None:
+        loss.config.cost_gae_lambda = args.cost_gae_lambda
     import torch
     from torchrl.collectors import Collector
 
@@ -116,6 +122,7 @@ def main() -> None:
 
     seed = cfg.seed + 2000
     result = {"run": str(run), "batches": args.batches, "pool": args.pool, "subspace": args.subspace,
+              "cost_gae_lambda": loss.config.cost_gae_lambda,
               "c": c, "max_kl": update.max_kl,
               "old": measured_cost(collect(args.batches, seed))}
     print(f"old policy: J_c = {result['old']['J_c']:.2f} +- {result['old']['sem']:.2f}", flush=True)
@@ -131,8 +138,10 @@ def main() -> None:
               f"{info['measured_cost_change']:+.2f} +- {info['change_sem']:.2f} (J_c {info['J_c']:.2f}), "
               f"KL {info['kl']:.4f}", flush=True)
     suffix = (f"_pool{args.pool}" if args.pool > 1 else "") + \
-        (f"_{args.subspace}" if args.subspace != "all" else "")
-    target = OUT_DIR / f"effect_{run.name}{suffix}.json"
+        (f"_{args.subspace}" if args.subspace != "all" else "") + \
+        (f"_clam{args.cost_gae_lambda:g}" if args.cost_gae_lambda is not None else "")
+    tag = f"{args.tag}_" if args.tag else ""
+    target = OUT_DIR / f"effect_{tag}{run.name}{suffix}.json"
     target.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {target}")
 

@@ -2,7 +2,7 @@
 
 Usage (repository root): ``python experiments/diagnostics/cost_step_snr.py results/runs/cpo_bc_n3_s0
 [--batches 4] [--advantage td0] [--num-envs 64]`` writes
-``results/diagnostics/snr_<run name>[_envs<K>].json`` and prints one row per advantage
+``results/diagnostics/snr_[<tag>_]<run name>[_envs<K>].json`` (``--tag``) and prints one row per advantage
 estimator, Fisher damping and parameter subspace.
 
 The run's final policy and critics collect ``--batches`` fresh 2048-step batches on the
@@ -51,6 +51,7 @@ def main() -> None:
                         help="parallel maps per batch (default: the run's); the batch keeps its size")
     parser.add_argument("--stride", type=int, default=1,
                         help="use every k-th batch only (the k-th, 2k-th, ...), so that they share no episode")
+    parser.add_argument("--tag", default="", help="prefix of the run name in the output file")
     args = parser.parse_args()
     from trained_run import load_run  # this directory is on sys.path
 
@@ -112,7 +113,8 @@ def main() -> None:
                "c": c, "c_per_batch": cs,
                "recovery_threshold": c * c / (2 * update.max_kl), "rows": rows}
     suffix = f"_envs{args.num_envs}" if args.num_envs is not None else ""
-    target = OUT_DIR / f"snr_{run.name}{suffix}.json"
+    tag = f"{args.tag}_" if args.tag else ""
+    target = OUT_DIR / f"snr_{tag}{run.name}{suffix}.json"
     target.write_text(json.dumps(summary, indent=1) + "\n")
     print(f"recovery threshold c^2 / (2 delta) = {summary['recovery_threshold']:.0f}; wrote {target}")
 

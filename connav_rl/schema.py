@@ -212,7 +212,7 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"algo.bc_pretrain.rounds={pre.rounds} needs the BC expert, which "
                           f"algo {algo.name} (lambda_e = {algo.lambda_e}) does not load; set "
                           f"algo.bc_pretrain.rounds=0")
-    if pre.frames % cfg.num_envs:
+    if pre.rounds and pre.frames % cfg.num_envs:  # only a warm start that runs is checked against num_envs
         raise ConfigError(f"algo.bc_pretrain.frames must be a multiple of num_envs "
                           f"({cfg.num_envs}), got {pre.frames}")
     if cfg.env.split not in ("train", "test", "random"):

@@ -98,3 +98,7 @@ def test_a_run_with_the_warm_start_records_its_rounds(tmp_path):
 def test_bad_warm_start_options_are_named(overrides, message):
     with pytest.raises(schema.ConfigError, match=message):
         schema.validate_train(_compose(*overrides))
+
+
+def test_the_warm_start_off_does_not_constrain_num_envs():
+    schema.validate_train(_compose("num_envs=12", "algo.frames_per_batch=2040"))  # 16384 % 12 != 0

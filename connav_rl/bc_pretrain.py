@@ -27,10 +27,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from connav_rl.models import ACTION_KEY, OBS_KEY
 from connav_rl.objectives.cpo import bc_error
-
-OBS_KEY = ("agents", "observation")
-ACTION_KEY = ("agents", "action")
 
 
 @dataclass

@@ -776,5 +776,5 @@ expose_config(CPOLoss, CPOLossConfig)
 
 
 __all__ = ["ADVANTAGES", "CONNAV_KEYS", "COST_TERMINALS", "COST_UNITS", "CPOCase", "CPOLoss", "CPOLossConfig",
-           "CostStats", "PreparedBatch", "deterministic_action", "entropy_of", "expose_config",
+           "CostStats", "PreparedBatch", "bc_error", "deterministic_action", "entropy_of", "expose_config",
            "lagrangian_step", "mean_kl", "penalized_advantage", "sum_kl"]

@@ -52,7 +52,7 @@ def main() -> None:
     run = Path(args.run)
     cfg, env, loss, update, expert = load_run(run, 777)
     if args.cost_gae_lambda is not None:
-        loss.config.cost_gae_lambda = args.cost_gae_lambda
+        loss.cost_gae_lambda = args.cost_gae_lambda  # validated, like any CPOLoss setting
     import torch
     from torchrl.collectors import Collector
 

@@ -153,6 +153,28 @@ class CPOUpdateConfig:
                              f"got {self.critic_line_search!r}")
 
 
+def explained_variance(mse: float, target: torch.Tensor) -> float:
+    """``1 - mse / Var(target)``: the share of the targets' variance that a critic predicts.
+
+    This is R^2, the coefficient of determination: unlike the ``1 - Var(target - V) /
+    Var(target)`` of OpenAI baselines it counts a constant offset of V as error too.
+
+    Args:
+        mse: the critic's mean squared error on ``target`` (Eq. 11's loss).
+        target: ``[*]`` its targets; the variance is the population one (mean over samples,
+            like the loss).
+
+    Returns:
+        1 for a perfect critic, 0 for one no better than the targets' mean, negative for
+        worse; 0 when the targets are constant and predicted exactly, -inf when they are
+        constant and missed.
+    """
+    var = float(target.detach().double().var(unbiased=False)) if target.numel() > 1 else 0.0
+    if var == 0.0:
+        return 0.0 if mse == 0.0 else float("-inf")
+    return 1.0 - mse / var
+
+
 def flat_params(params: list[torch.Tensor]) -> torch.Tensor:
     """The parameters as one new flat vector ``[P]`` (a copy, detached)."""
     return torch.cat([p.detach().reshape(-1) for p in params])
@@ -350,7 +372,9 @@ class CPOUpdate:
             ``surrogate_improvement``, ``cost_surrogate_change``, ``expected_improvement``,
             ``predicted_kl``, ``predicted_cost_change`` (``b.x`` of the step before the line
             search), ``action_speed`` and ``expert_speed`` (mean norms of the deterministic
-            and the expert actions), when fitted ``loss_critic_fitted`` /
+            and the expert actions), ``ev_critic`` / ``ev_cost_critic`` (`explained_variance`
+            of the batch's targets by the critics before their fit, i.e. on data they were
+            not fitted on), when fitted ``loss_critic_fitted`` /
             ``loss_cost_critic_fitted``, and the wall times in seconds of each phase:
             ``time_advantages``, ``time_gradients`` (g, b and the Fisher product's factors
             or graph), ``time_cpo_step`` (the CG solves), ``time_line_search``,
@@ -490,6 +514,7 @@ class CPOUpdate:
                 with torch.no_grad():
                     before = float(loss.critic_loss(critic, vkey, target, tensordict))
             out[f"loss_{name}"] = before
+            out[f"ev_{name}"] = explained_variance(before, target)
         lap("time_critics")
         out.update(timings)
         return TensorDict({k: torch.tensor(v) for k, v in out.items()}, batch_size=[])
@@ -498,4 +523,5 @@ class CPOUpdate:
 expose_config(CPOUpdate, CPOUpdateConfig)
 
 
-__all__ = ["FISHER_KINDS", "CPOUpdate", "CPOUpdateConfig", "flat_params", "set_flat_params"]
+__all__ = ["FISHER_KINDS", "CPOUpdate", "CPOUpdateConfig", "explained_variance", "flat_params",
+           "set_flat_params"]

@@ -446,6 +446,35 @@ def test_real_update_keeps_the_measured_kl_within_eta(kwargs):
     assert float(out["loss_cost_critic_fitted"]) < float(out["loss_cost_critic"])
 
 
+def test_explained_variance_hand_computed():
+    target = torch.tensor([0.0, 2.0])  # population variance 1
+    assert update_module.explained_variance(0.5, target) == pytest.approx(0.5)
+    assert update_module.explained_variance(1.0, target) == pytest.approx(0.0)
+    assert update_module.explained_variance(3.0, target) == pytest.approx(-2.0)
+    assert update_module.explained_variance(0.0, torch.ones(3)) == 0.0
+    assert update_module.explained_variance(0.1, torch.ones(3)) == float("-inf")
+
+
+def test_step_reports_the_critics_explained_variance_before_their_fit():
+    import copy
+
+    import numpy as np
+    actor = make_actor()
+    update = make_update(actor, max_kl=0.01)
+    loss, tk = update.loss, update.loss.tensor_keys
+    td = make_batch(actor, b=8, t=64)
+    critics = {"critic": (copy.deepcopy(loss.critic_network), tk.value, tk.value_target),
+               "cost_critic": (copy.deepcopy(loss.cost_critic_network), tk.cost_value,
+                               tk.cost_value_target)}
+    out = update.step(td)
+    for name, (critic0, vkey, tkey) in critics.items():
+        with torch.no_grad():
+            pred = critic0(td.select(*critic0.in_keys).clone()).get(vkey).double().numpy().ravel()
+        target = td.get(tkey).double().numpy().ravel()  # the targets the step computed
+        expected = 1.0 - np.mean((pred - target) ** 2) / np.var(target)
+        assert float(out[f"ev_{name}"]) == pytest.approx(expected, rel=1e-4, abs=1e-5)
+
+
 def test_chunked_update_equals_the_one_chunk_update():
     import copy
 

@@ -10,7 +10,9 @@ range, all at once in one `VectorEnv`, and measures the paper's metrics:
 
 plus the connected-success rate (episodes that are both: the team reached the zone and
 stayed connected throughout, the task as a whole; the trainer selects its best policy by
-it), the collision and timeout rates and one row per episode. It needs only numpy, so the
+it), the collision and timeout rates, the disconnected-step rate (the steps with cost 1
+over all steps played: the training constraint's J_c per team step, on these maps and for
+the deterministic policy) and one row per episode. It needs only numpy, so the
 scripted baseline is measured without torch; `connav_rl.evaluate` wraps it for trained
 policies.
 """
@@ -42,7 +44,8 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
 
     Returns:
         ``{"success_rate", "connectivity_rate", "connected_success_rate", "travel_time",
-        "collision_rate", "timeout_rate", "n_episodes", "episodes": [per-episode dicts]}``; travel_time is
+        "collision_rate", "timeout_rate", "disconnected_step_rate", "n_episodes", "episodes":
+        [per-episode dicts]}``; travel_time is
         NaN (JSON null) when no episode succeeds.
     """
     kwargs = dict(n_robots=n_robots, split=split, map_seed=map_seed, n_maps=n_maps, **env_kwargs)
@@ -57,12 +60,14 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
     outcome = np.full(n_maps, "", dtype=object)
     length = np.zeros(n_maps, dtype=np.int64)
     ep_return = np.zeros(n_maps)
+    disconnected = np.zeros(n_maps, dtype=np.int64)
     while running.any():
         actions = np.asarray(policy(obs), dtype=np.float64)
         obs, reward, cost, terminated, truncated, infos = venv.step(actions)
         live = running
         ep_return[live] += reward[live].mean(axis=1)
         connected[live] &= cost[live] == 0
+        disconnected[live] += cost[live] != 0
         min_lambda2[live] = np.minimum(min_lambda2[live], infos["lambda2"][live])
         done = live & (terminated | truncated)
         collided = infos["collided"].any(axis=1)
@@ -76,7 +81,8 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
     episodes = [
         {"map_seed": int(seeds[k]), "outcome": str(outcome[k]), "steps": int(length[k]),
          "time": float(length[k] * dt), "connected": bool(connected[k]),
-         "min_lambda2": float(min_lambda2[k]), "return": float(ep_return[k])}
+         "disconnected_steps": int(disconnected[k]), "min_lambda2": float(min_lambda2[k]),
+         "return": float(ep_return[k])}
         for k in range(n_maps)
     ]
     success = outcome == "success"
@@ -87,6 +93,7 @@ def evaluate(policy: Policy, n_robots: int = 4, split: str = "test", map_seed: i
         "travel_time": float(length[success].mean() * dt) if success.any() else float("nan"),
         "collision_rate": float((outcome == "collision").mean()),
         "timeout_rate": float((outcome == "timeout").mean()),
+        "disconnected_step_rate": float(disconnected.sum() / max(int(length.sum()), 1)),
         "n_episodes": n_maps,
         "episodes": episodes,
     }

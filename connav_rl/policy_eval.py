@@ -25,7 +25,7 @@ from connav_rl.provenance import portable_command
 from connav_rl.schema import ConfigError
 
 METRICS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
-           "timeout_rate")
+           "timeout_rate", "disconnected_step_rate")
 """The summary metrics, in the order they are printed."""
 
 SPLITS = ("train", "test")
@@ -197,7 +197,8 @@ def summary_line(report: dict) -> str:
             f"({where}): success {report['success_rate']:.2f}, connectivity {report['connectivity_rate']:.2f}, "
             f"both {report['connected_success_rate']:.2f}, "
             f"travel time {travel}, collisions {report['collision_rate']:.2f}, timeouts "
-            f"{report['timeout_rate']:.2f} [{report['wall_time_s']:.1f} s]")
+            f"{report['timeout_rate']:.2f}, disconnected steps {report['disconnected_step_rate']:.3f} "
+            f"[{report['wall_time_s']:.1f} s]")
 
 
 def record_episode(policy, map_index: int = 0, split: str = "test", map_seed: int | None = None,

@@ -143,7 +143,7 @@ SELECT_BY = "connected_success_rate"
 """The validation metric `policy_best.pt` maximises: success and connectivity in one episode."""
 
 VALIDATION_METRICS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time",
-                      "collision_rate", "timeout_rate")
+                      "collision_rate", "timeout_rate", "disconnected_step_rate")
 """Metrics of `connav_env.evaluation.evaluate` kept in a validation row."""
 
 

@@ -32,9 +32,10 @@ from connav_rl.schema import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
 KEYS = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
-        "timeout_rate", "episodes", "checkpoint", "policy", "algo", "seed", "n_robots", "n_maps", "split",
-        "map_seed", "max_cycles", "wall_time_s", "command", "env_config")
-EPISODE_KEYS = {"map_seed", "outcome", "steps", "time", "connected", "min_lambda2", "return"}
+        "timeout_rate", "disconnected_step_rate", "episodes", "checkpoint", "policy", "algo", "seed", "n_robots",
+        "n_maps", "split", "map_seed", "max_cycles", "wall_time_s", "command", "env_config")
+EPISODE_KEYS = {"map_seed", "outcome", "steps", "time", "connected", "disconnected_steps", "min_lambda2",
+                "return"}
 SHORT = 20
 """Episode cut of the trained-policy cases (steps)."""
 
@@ -110,6 +111,10 @@ def test_cli_on_scripted_expert_and_lambda2_writes_every_key_and_prints_the_summ
         assert f"{n} robots, {n_maps} maps" in stdout and "success" in stdout and "wrote out/" in stdout
         rates = [report[k] for k in ("success_rate", "collision_rate", "timeout_rate")]
         assert abs(sum(rates) - 1.0) < 1e-9
+        episodes = report["episodes"]
+        assert report["disconnected_step_rate"] == pytest.approx(
+            sum(e["disconnected_steps"] for e in episodes) / sum(e["steps"] for e in episodes))
+        assert all((e["disconnected_steps"] == 0) == e["connected"] for e in episodes)
 
 
 def test_cli_metrics_agree_with_the_env_evaluation_called_directly(cli_reports):
@@ -217,6 +222,7 @@ def test_gif_option_renders_the_evaluated_episode(tmp_path):
     assert (episode["outcome"], episode["steps"], episode["map_seed"]) == (row["outcome"], row["steps"],
                                                                           row["map_seed"])
     assert bool(episode["connected"].all()) == row["connected"]
+    assert int((~episode["connected"][1:]).sum()) == row["disconnected_steps"]  # index 0 is the reset
     assert episode["lambda2"].min() == pytest.approx(row["min_lambda2"])
 
 

@@ -36,7 +36,11 @@ Equations (paper = Li, Jie, Kong and Cheng, ICRA 2021, restated in ``docs/PAPER.
 * Episode ends and the cost (``cost_terminal``): with ``"continue"`` (default) a
   terminal step (collision or success) is a truncation for the cost: V_c bootstraps from
   the final observation, and a collision does not end the cost. With ``"end"`` the cost
-  ends with the env's termination, as the reward always does.
+  ends with the env's termination, as the reward always does. ``"absorbing"``
+  (experimental) charges a collision as a disconnection that lasts forever,
+  ``gamma_c / (1 - gamma_c)`` discounted steps on the collision step (`collision_charge`;
+  in J_c and A_c alike), and ends the cost at any termination, so that a crash can never
+  lower the cost; it is meant for a short cost horizon (gamma_c = 0.95: 19 steps).
 * Advantages, Algorithm 1 line 12: GAE(lambda) (``advantage="gae"``, the default;
   TorchRL's ``vec_generalized_advantage_estimate``) or the one-step TD of Algorithm 1,
   ``A = r + gamma V(o') - V(o)`` and ``A_c = c + gamma_c V_c(o') - V_c(o)``
@@ -78,7 +82,7 @@ from connav_rl.objectives.trust_region import CPOCase
 COST_UNITS = ("step", "episode")
 """Units of J_c, d, c and b (see the module docstring)."""
 
-COST_TERMINALS = ("continue", "end")
+COST_TERMINALS = ("continue", "end", "absorbing")
 """What an episode's end means for the cost (`CPOLossConfig.cost_terminal`)."""
 
 ADVANTAGES = ("gae", "td0")
@@ -109,8 +113,9 @@ class CPOLossConfig:
         cost_units: ``"step"`` (J_c, d, c and b per team timestep) or ``"episode"`` (per
             trajectory, discounted by gamma_c); see the module docstring.
         cost_terminal: ``"continue"`` (an episode's end is a truncation for the cost: V_c
-            bootstraps from the final observation) or ``"end"`` (the env's termination, as
-            for the reward: a crash ends the cost).
+            bootstraps from the final observation), ``"end"`` (the env's termination, as
+            for the reward: a crash ends the cost) or ``"absorbing"`` (experimental: a
+            collision costs `collision_charge` and ends the cost, as does a success).
         lagrangian_lr: experimental (0 = off; not the paper's method): with
             ``constrained=False``, a Lagrangian penalty instead of the CPO constraint. Each
             update first raises the multiplier by dual ascent on the measured cost,
@@ -160,7 +165,8 @@ class CPOLossConfig:
         if self.cost_units not in COST_UNITS:
             raise ValueError(f"{prefix}cost_units must be step or episode, got {self.cost_units!r}")
         if self.cost_terminal not in COST_TERMINALS:
-            raise ValueError(f"{prefix}cost_terminal must be continue or end, got {self.cost_terminal!r}")
+            raise ValueError(f"{prefix}cost_terminal must be continue, end or absorbing, got "
+                             f"{self.cost_terminal!r}")
         if not (self.lagrangian_lr >= 0 and math.isfinite(self.lagrangian_lr)):
             raise ValueError(f"{prefix}lagrangian_lr must be >= 0 and finite, got {self.lagrangian_lr!r}")
         if self.lagrangian_lr > 0 and self.constrained:
@@ -283,6 +289,24 @@ class PreparedBatch:
     split: int = 0  # rows [0, split) and [split, R) are the two halves (whole env streams)
 
 
+def collision_charge(collision: torch.Tensor, gamma_c: float) -> torch.Tensor:
+    """The cost put on a step whose collision ends the episode (``cost_terminal="absorbing"``).
+
+    A crashed team is lost to the mission: it is charged as if disconnected at every later
+    step, ``K = sum_{k>=1} gamma_c^k = gamma_c / (1 - gamma_c)`` discounted steps (19 for
+    gamma_c = 0.95), and the cost ends there.
+
+    Args:
+        collision: ``[*]`` bool, the step ended its episode by a collision.
+        gamma_c: cost discount, in (0, 1).
+
+    Returns:
+        ``[*]`` charges in the default float dtype, 0 where there is no collision.
+    """
+    charge = gamma_c / (1.0 - gamma_c)
+    return collision.to(torch.get_default_dtype()) * charge
+
+
 def lagrangian_step(multiplier: float, episode_cost: float, cost_limit: float, lr: float) -> float:
     """Dual ascent on the Lagrange multiplier of ``J_c <= d``: ``max(0, kappa + lr (J_c - d))``."""
     return max(0.0, multiplier + lr * (episode_cost - cost_limit))
@@ -355,6 +379,8 @@ class CPOLoss(LossModule):
             terminated: team terminated flag, read under ``"next"``.
             episode_step: optional step index inside the episode, at the root
                 (``cost_units="episode"`` only).
+            collision: team flag of a collision, read under ``"next"``
+                (``cost_terminal="absorbing"`` only).
         """
 
         advantage: NestedKey = "advantage"
@@ -371,6 +397,7 @@ class CPOLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         episode_step: NestedKey = "step_count"
+        collision: NestedKey = "collision"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -440,6 +467,8 @@ class CPOLoss(LossModule):
         tk = self.tensor_keys
         keys += [tk.action, tk.sample_log_prob]
         signals = (tk.reward, tk.done, tk.terminated) + ((tk.cost,) if self._has_cost else ())
+        if self._has_cost and self.config.cost_terminal == "absorbing":
+            signals += (tk.collision,)
         for key in signals:
             keys.append(("next", *((key,) if isinstance(key, str) else key)))
         if self.config.lambda_e > 0:
@@ -488,8 +517,18 @@ class CPOLoss(LossModule):
         return out.get(key)
 
     def team_cost(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The cost signal ``("next", cost)`` ``[*B, T, 1]`` in the default float dtype."""
-        return tensordict.get("next").get(self.tensor_keys.cost).to(torch.get_default_dtype())
+        """The cost signal ``("next", cost)`` ``[*B, T, 1]`` in the default float dtype.
+
+        With ``cost_terminal="absorbing"`` a step whose collision ends the episode also
+        carries `collision_charge`.
+        """
+        tk = self.tensor_keys
+        nxt = tensordict.get("next")
+        cost = nxt.get(tk.cost).to(torch.get_default_dtype())
+        if self.config.cost_terminal != "absorbing":
+            return cost
+        crash = nxt.get(tk.collision).bool() & nxt.get(tk.done).bool()
+        return cost + collision_charge(crash.reshape(cost.shape), self.config.gamma_c)
 
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write A, A_c (Algorithm 1 line 12) and the Eq. (11) targets into ``tensordict``.
@@ -517,7 +556,8 @@ class CPOLoss(LossModule):
                  tk.advantage, tk.value_target, terminated)]
         if self._has_cost:
             cost_lambda = self.config.gae_lambda if self.config.cost_gae_lambda is None else self.config.cost_gae_lambda
-            # cost_terminal="continue": an episode's end is a truncation for the cost
+            # cost_terminal="continue": an episode's end is a truncation for the cost; with
+            # "absorbing" the charge in team_cost is the rest of a crash, so the end is terminal
             cost_term = torch.zeros_like(terminated) if self.config.cost_terminal == "continue" else terminated
             jobs.append((self.cost_critic_network, tk.cost_value, self.team_cost(tensordict),
                          self.config.gamma_c, cost_lambda, tk.cost_advantage, tk.cost_value_target,
@@ -776,5 +816,5 @@ expose_config(CPOLoss, CPOLossConfig)
 
 
 __all__ = ["ADVANTAGES", "CONNAV_KEYS", "COST_TERMINALS", "COST_UNITS", "CPOCase", "CPOLoss", "CPOLossConfig",
-           "CostStats", "PreparedBatch", "bc_error", "deterministic_action", "entropy_of", "expose_config",
-           "lagrangian_step", "mean_kl", "penalized_advantage", "sum_kl"]
+           "CostStats", "PreparedBatch", "bc_error", "collision_charge", "deterministic_action", "entropy_of",
+           "expose_config", "lagrangian_step", "mean_kl", "penalized_advantage", "sum_kl"]

@@ -359,6 +359,39 @@ def test_per_step_statistics_are_the_fraction_of_disconnected_team_steps():
         make_loss(cost_terminal="stop")
 
 
+def test_collision_charge_by_hand_and_against_a_float64_sum():
+    from connav_rl.objectives.cpo import collision_charge
+
+    out = collision_charge(torch.tensor([True, False, True]), gamma_c=0.95)
+    assert out.tolist() == pytest.approx([19.0, 0.0, 19.0])  # 0.95 / 0.05
+    series = math.fsum(0.9**k for k in range(1, 2000))  # disconnected at every later step
+    assert collision_charge(torch.tensor([True]), gamma_c=0.9).item() == pytest.approx(series, rel=1e-6)
+
+
+def test_absorbing_is_the_end_rule_with_the_charge_added_to_the_cost():
+    actor = make_actor()
+    loss = make_loss(actor, advantage="gae", cost_terminal="absorbing", gamma_c=0.95)
+    plain = make_loss(actor, advantage="gae", cost_terminal="end", gamma_c=0.95)
+    plain.load_state_dict(loss.state_dict())
+    td = make_batch(actor, b=3, t=32)
+    g = torch.Generator().manual_seed(5)
+    nxt = td["next"]
+    nxt["collision"] = nxt["terminated"] | (torch.rand(3, 32, 1, generator=g) < 0.05)  # not done: no charge
+    added = td.clone()
+    for i in range(3):
+        for t in range(32):
+            if bool(nxt["collision"][i, t, 0] and nxt["done"][i, t, 0]):
+                added["next", "cost"][i, t, 0] += 0.95 / 0.05
+    assert int((nxt["collision"] & nxt["done"]).sum()) > 0
+    assert loss.cost_stats(td).episode_cost == pytest.approx(plain.cost_stats(added).episode_cost, rel=1e-6)
+    assert loss.cost_stats(td).episode_cost > plain.cost_stats(td).episode_cost
+    loss.compute_advantages(td)
+    plain.compute_advantages(added)
+    for key in ("cost_advantage", "cost_value_target", "advantage", "value_target"):
+        torch.testing.assert_close(td[key], added[key])
+    assert ("next", "collision") in loss.in_keys and ("next", "collision") not in plain.in_keys
+
+
 # ---------------------------------------------------------------- forward
 
 

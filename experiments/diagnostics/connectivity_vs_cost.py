@@ -9,7 +9,8 @@ evaluation JSON (``results/eval/<runs folder suffix>/<run name>.json``, as `make
 names them), the mean of ``train/J_c`` (per team step, the stochastic policy) and of the
 training connectivity rate over the updates with ``frames`` in the window, against the test
 maps' connectivity rate of the run's last policy (deterministic). The threshold ``d`` of
-each run is kept, so the figure shows where J_c ~ d puts the test connectivity.
+each run is kept, so the figure shows where J_c ~ d puts the test connectivity. Runs with
+``algo.cost_terminal=absorbing`` are left out: their J_c holds the collision charges too.
 """
 
 from __future__ import annotations
@@ -33,13 +34,14 @@ def eval_path(run: Path) -> Path:
 
 
 def run_point(run: Path, lo: int, hi: int) -> dict | None:
-    """The run's window means and test rates, or None (per-episode units, no evaluation, no rows)."""
+    """The run's window means and test rates, or None (see the module docstring for the skips)."""
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
     algo = cfg.get("algo") or {}
     ev = eval_path(run)
-    if algo.get("cost_units", "episode") != "step" or not ev.exists():
+    if algo.get("cost_units", "episode") != "step" or algo.get("cost_terminal") == "absorbing" \
+            or not ev.exists():
         return None
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     rows = [r for r in rows if lo <= r["frames"] <= hi and "train/J_c" in r]

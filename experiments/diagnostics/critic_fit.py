@@ -1,7 +1,8 @@
 """How well do the critics predict returns of fresh batches, and what fit recipe does better?
 
 Usage (repository root): ``python experiments/diagnostics/critic_fit.py results/runs/cpo_bc_n3_s0
-[--batches 8] [--held-out 2]`` writes ``results/diagnostics/critics_<run name>.json``.
+[--batches 8] [--held-out 2] [--as-trained] [--tag T]`` writes
+``results/diagnostics/critics_[<T>_]<run name>.json``.
 
 The run's final policy collects ``--batches`` batches (training maps, the run's config); the
 Eq. (11) targets come from `CPOLoss.compute_advantages` with the run's critics. The last
@@ -14,7 +15,7 @@ Eq. (11) targets come from `CPOLoss.compute_advantages` with the run's critics. 
   pooled, with its EV on those batches (``ev_fit``) and on the held-out ones (``ev_held_out``).
   ``(20, 1)`` is what one training update does. Each recipe row also holds ``forwards``
   (critic forward passes of the fit, one per L-BFGS closure evaluation plus the final loss)
-  and ``fit_s`` (its seconds).
+  and ``fit_s`` (its seconds). ``--as-trained`` keeps only the first rows.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ def main() -> None:
     parser.add_argument("run")
     parser.add_argument("--batches", type=int, default=8)
     parser.add_argument("--held-out", type=int, default=2)
+    parser.add_argument("--as-trained", action="store_true", help="only the run's critics, no refits")
+    parser.add_argument("--tag", default="", help="prefix of the run name in the output file")
     args = parser.parse_args()
     from trained_run import explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
@@ -57,7 +60,7 @@ def main() -> None:
             ev = explained_variance(loss._values(critic, vkey, held), held.get(tkey))
         rows.append({"critic": name, "recipe": "as trained", "ev_held_out": ev})
         print(json.dumps(rows[-1]), flush=True)
-        for iters, k in RECIPES:
+        for iters, k in () if args.as_trained else RECIPES:
             if k > len(fit_pool):
                 continue
             fitted = copy.deepcopy(critic)
@@ -76,7 +79,7 @@ def main() -> None:
                     "ev_fit": explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
                     "ev_held_out": explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
             print(json.dumps(rows[-1]), flush=True)
-    target = OUT_DIR / f"critics_{run.name}.json"
+    target = OUT_DIR / f"critics_{args.tag + '_' if args.tag else ''}{run.name}.json"
     target.write_text(json.dumps({"run": str(run), "batches": args.batches, "held_out": args.held_out,
                                   "rows": rows}, indent=1) + "\n")
     print(f"wrote {target}")

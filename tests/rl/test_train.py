@@ -655,7 +655,7 @@ def test_bad_validation_options_are_named(override, message):
 
 @pytest.mark.parametrize(("override", "message"), [
     ("algo.cost_units=trajectory", r"^algo\.cost_units must be step or episode"),
-    ("algo.cost_terminal=stop", r"^algo\.cost_terminal must be continue or end"),
+    ("algo.cost_terminal=stop", r"^algo\.cost_terminal must be continue, end or absorbing, got .stop."),
 ])
 def test_bad_constraint_options_are_named(override, message):
     with pytest.raises(schema.ConfigError, match=message):

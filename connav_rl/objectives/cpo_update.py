@@ -62,6 +62,7 @@ from connav_rl.objectives.fisher import (
     normal_of,
 )
 from connav_rl.objectives.trust_region import (
+    check_recovery_fraction,
     cpo_step,
     fisher_vector_product,
     flat_grad,
@@ -102,6 +103,10 @@ class CPOUpdateConfig:
             CPO dual (`cpo_step`'s ``halves``). The halves are disjoint sets of env streams
             when the batch has more than one stream (``[*B, T]`` with ``prod(B) > 1``), else
             the two halves of the time axis.
+        recovery_fraction: rho in (0, 1]: when no point of the trust region satisfies the
+            constraint, ask for the share rho of the largest cost decrease and spend the
+            rest of the region on the reward (`CPOCase.PARTIAL_RECOVERY`, experimental);
+            1 is the paper's recovery step, which follows the cost alone.
         critic_lr: L-BFGS step size (Table II: 0.1).
         critic_iters: L-BFGS ``max_iter`` per fit (`torch.optim.LBFGS`'s default, 20).
         critic_history: L-BFGS ``history_size``.
@@ -119,6 +124,7 @@ class CPOUpdateConfig:
     fisher: str = "auto"
     chunk_size: int | None = 1024
     debias_dual: bool = True
+    recovery_fraction: float = 1.0
     critic_lr: float = 0.1
     critic_iters: int = 20
     critic_history: int = 10
@@ -144,6 +150,7 @@ class CPOUpdateConfig:
         for name in ("cg_iters", "fvp_subsample", "critic_iters", "critic_history", "max_backtracks"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{prefix}{name} must be >= 1, got {getattr(self, name)!r}")
+        check_recovery_fraction(self.recovery_fraction, f"{prefix}recovery_fraction")
         if self.chunk_size is not None and int(self.chunk_size) < 1:
             raise ValueError(f"{prefix}chunk_size must be >= 1 or null, got {self.chunk_size!r}")
         if not (self.critic_lr > 0 and math.isfinite(self.critic_lr)):
@@ -452,7 +459,8 @@ class CPOUpdate:
         c = (batch.stats.episode_cost - loss.config.cost_limit) if use_cost else 0.0
         step, case, info = cpo_step(g, b, c, fvp, cfg.max_kl, cg_iters=cfg.cg_iters,
                                     damping=cfg.damping, halves=halves,
-                                    half_weight=1.0 if split is None else split / n_rows)
+                                    half_weight=1.0 if split is None else split / n_rows,
+                                    recovery_fraction=cfg.recovery_fraction)
         del fvp, kl_terms  # free the graphs and factors before the line search
         lap("time_cpo_step")
 

@@ -66,6 +66,11 @@ class CPOCase(IntEnum):
     feasible, the step is the TRPO step ``sqrt(2 delta / q) H^-1 g``."""
     TRPO = 4
     """No constraint (``b is None``): the TRPO step ``sqrt(2 delta / q) H^-1 g``."""
+    PARTIAL_RECOVERY = 5
+    """Not in the reference: the situation of ``INFEASIBLE_RECOVERY`` with a recovery
+    fraction ``rho < 1`` (`cpo_dual`): the step asks for ``b.x = -rho sqrt(2 delta s)``, the
+    share ``rho`` of the largest cost decrease, and spends the rest of the trust region on
+    the reward direction."""
 
     @property
     def current_policy_feasible(self) -> bool:
@@ -259,6 +264,7 @@ def cpo_step(
     residual_tol: float = 1e-10,
     halves: tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     half_weight: float = 0.5,
+    recovery_fraction: float = 1.0,
 ) -> tuple[torch.Tensor, CPOCase, dict[str, float]]:
     """The CPO (or TRPO) parameter step from the dual of the linear-quadratic problem.
 
@@ -291,6 +297,10 @@ def cpo_step(
             shrunk, if needed, into the trust region of the sample quadratic form.
             Needs ``b``.
         half_weight: w, the first half's share of the batch (0.5 for equal halves).
+        recovery_fraction: rho in (0, 1]; when no point of the trust region is feasible and
+            ``rho < 1``, the step is `cpo_dual`'s partial recovery
+            (`CPOCase.PARTIAL_RECOVERY`) instead of the pure recovery step. 1: the paper's
+            recovery step.
 
     Returns:
         ``(x, case, info)``: the step ``[P]`` (to *add* to the old parameters), the
@@ -318,6 +328,7 @@ def cpo_step(
         )
     if halves is not None and b is None:
         raise ValueError("halves needs the cost gradient b")
+    check_recovery_fraction(recovery_fraction)
     delta = float(max_kl)
     hv = (lambda v: fvp(v) + damping * v) if damping else fvp
     c_val = 0.0 if b is None else float(c)
@@ -366,7 +377,7 @@ def cpo_step(
         # no cost direction detectable across the halves: recover along the sample -H^-1 b
         nu = math.sqrt(2.0 * delta / s)
         return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
-    a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta)
+    a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
     if case == CPOCase.INFEASIBLE_RECOVERY and e:
         e = -math.sqrt(2.0 * delta / s)  # the recovery step fills the trust region exactly
     return result(a, e, case, lam, nu, degenerate)
@@ -406,12 +417,42 @@ def _trpo_coefficients(q: float, delta: float, case: CPOCase, degenerate: bool =
     return 1.0 / lam, 0.0, case, lam, 0.0, degenerate
 
 
-def cpo_dual(q: float, r: float, s: float, c: float,
-             delta: float) -> tuple[float, float, CPOCase, float, float, bool]:
+def check_recovery_fraction(recovery_fraction: float, name: str = "recovery_fraction") -> None:
+    """Raise ValueError naming ``name`` unless ``0 < recovery_fraction <= 1``."""
+    if not (isinstance(recovery_fraction, (int, float)) and 0.0 < recovery_fraction <= 1.0):
+        raise ValueError(f"{name} must be in (0, 1], got {recovery_fraction!r}")
+
+
+def partial_recovery_target(s: float, delta: float, recovery_fraction: float) -> float:
+    """The relaxed violation ``c' = rho sqrt(2 delta s)`` of the partial recovery step.
+
+    ``sqrt(2 delta s)`` is the largest decrease of ``b.x`` inside the trust region; asking
+    for ``c' + b.x <= 0`` instead of ``c + b.x <= 0`` (infeasible) demands the share rho of
+    it and leaves ``0.5 x.H.x = (1 - rho^2) delta`` of the region to the reward direction
+    orthogonal to ``H^-1 b`` (not in the paper; ``rho = 1`` is its recovery step).
+
+    Args:
+        s: ``b.H^-1.b > 0``.
+        delta: trust-region size.
+        recovery_fraction: rho in (0, 1].
+
+    Returns:
+        ``c' > 0``.
+    """
+    return recovery_fraction * math.sqrt(2.0 * delta * s)
+
+
+def cpo_dual(q: float, r: float, s: float, c: float, delta: float,
+             recovery_fraction: float = 1.0) -> tuple[float, float, CPOCase, float, float, bool]:
     """The dual solution of the CPO problem from its scalars (Achiam et al. 2017, appendix 10.2).
 
     The step is ``x = a H^-1 g + e H^-1 b``; everything the dual needs is
     ``q = g.H^-1.g``, ``r = g.H^-1.b``, ``s = b.H^-1.b``, ``c = J_c - d`` and delta.
+
+    When no point of the trust region is feasible (``c > sqrt(2 delta s)``) the step is the
+    paper's recovery step, or with ``recovery_fraction`` rho < 1 (and a reward direction,
+    ``q > 0``) the dual solution of the relaxed problem whose violation is
+    `partial_recovery_target` (`CPOCase.PARTIAL_RECOVERY`).
 
     Degenerate inputs, never a division by zero: ``q <= 1e-12`` (no reward direction)
     gives ``x = 0`` when the policy is feasible and the smallest step onto the constraint
@@ -434,6 +475,11 @@ def cpo_dual(q: float, r: float, s: float, c: float,
     a_coef = max(q - r * r / s, 0.0)  # A = q - r^2/s >= 0 (Cauchy-Schwarz in the H^-1 metric)
     b_coef = 2.0 * delta - c * c / s  # B = 2 delta - c^2/s > 0: boundary cuts the region
 
+    if c > 0.0 and b_coef <= 0.0 and recovery_fraction < 1.0 and q_ok:
+        # Partial recovery: the feasible-recovery solution of c' = rho sqrt(2 delta s) < c.
+        a, e, _, lam, nu, degenerate = cpo_dual(q, r, s, partial_recovery_target(s, delta, recovery_fraction),
+                                                delta)
+        return a, e, CPOCase.PARTIAL_RECOVERY, lam, nu, degenerate
     if c > 0.0 and b_coef <= 0.0:
         # Infeasible recovery (Achiam et al. 2017, sec. 6.2): x = -sqrt(2 delta / s) H^-1 b.
         nu = math.sqrt(2.0 * delta / s)

@@ -656,6 +656,8 @@ def test_bad_validation_options_are_named(override, message):
 @pytest.mark.parametrize(("override", "message"), [
     ("algo.cost_units=trajectory", r"^algo\.cost_units must be step or episode"),
     ("algo.cost_terminal=stop", r"^algo\.cost_terminal must be continue, end or absorbing, got .stop."),
+    ("algo.recovery_fraction=0", r"^algo\.recovery_fraction must be in \(0, 1\], got 0"),
+    ("algo.recovery_fraction=1.5", r"^algo\.recovery_fraction must be in \(0, 1\], got 1\.5"),
 ])
 def test_bad_constraint_options_are_named(override, message):
     with pytest.raises(schema.ConfigError, match=message):
@@ -664,9 +666,10 @@ def test_bad_constraint_options_are_named(override, message):
 
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
-                   "algo.cost_terminal=end", "algo.debias_dual=false")
+                   "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5")
     _, loss, update, _ = training.build(cfg)
     assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("episode", "end", False)
+    assert update.recovery_fraction == 0.5
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=128")
     _, loss, update, _ = training.build(cfg)

@@ -67,10 +67,15 @@ def c_for_case(case: CPOCase, h, b, delta, rng) -> float:
 
 def solve(h, g, b, c, delta):
     """`cpo_step` with an exact (n-iteration) CG on the explicit H, in float64."""
+    return solve_with(h, g, b, c, delta)
+
+
+def solve_with(h, g, b, c, delta, **options):
+    """`solve` with more `cpo_step` options."""
     ht = torch.tensor(h)
     x, case, info = cpo_step(
         torch.tensor(g), None if b is None else torch.tensor(b), c,
-        lambda v: ht @ v, delta, cg_iters=2 * len(g), residual_tol=1e-30,
+        lambda v: ht @ v, delta, cg_iters=2 * len(g), residual_tol=1e-30, **options,
     )
     return x.numpy(), case, info
 
@@ -496,6 +501,46 @@ def test_infeasible_case_is_the_recovery_step_and_the_least_infeasible_point():
         assert info["lam"] == 0.0 and info["nu"] == pytest.approx(math.sqrt(2 * delta / s))
 
 
+@pytest.mark.parametrize("rho", [0.3, 0.7, 0.95])
+def test_partial_recovery_is_the_optimum_of_the_relaxed_problem(rho):
+    # infeasible problems: with rho < 1 the step must solve max g.x s.t. b.x <= -rho sqrt(2 delta s)
+    rng = np.random.default_rng(int(100 * rho))
+    n_active = 0
+    for _ in range(N_PROBLEMS):
+        h, g, b, delta = random_problem(rng)
+        c = c_for_case(CPOCase.INFEASIBLE_RECOVERY, h, b, delta, rng)
+        x, case, info = solve_with(h, g, b, c, delta, recovery_fraction=rho)
+        assert case is CPOCase.PARTIAL_RECOVERY and not case.current_policy_feasible
+        target = rho * math.sqrt(2 * delta * float(b @ np.linalg.solve(h, b)))
+        ref = slsqp(g, h, delta, linear=(b, target))
+        assert ref is not None, "brute force found no feasible optimum"
+        assert rel_err(x, ref) <= REL_TOL, (rel_err(x, ref), info)
+        assert 0.5 * x @ h @ x <= delta * (1 + 1e-8)
+        assert b @ x <= -target * (1 - 1e-8)  # at least the share rho of the largest decrease
+        assert info["predicted_cost_change"] == pytest.approx(float(b @ x))
+        n_active += info["nu"] > 0
+    assert n_active >= 0.5 * N_PROBLEMS  # mostly the cost share binds
+
+
+def test_partial_recovery_by_hand_and_its_argument_checks():
+    eye = torch.eye(2, dtype=torch.float64)
+    g, b = torch.tensor([1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 0.0], dtype=torch.float64)
+    # c = 2 > sqrt(2 delta s) = 1; rho = 0.6: max x1 + x2 s.t. x1 <= -0.6, |x| <= 1 -> (-0.6, 0.8)
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, recovery_fraction=0.6)
+    assert case is CPOCase.PARTIAL_RECOVERY
+    torch.testing.assert_close(x, torch.tensor([-0.6, 0.8], dtype=torch.float64))
+    # rho = 1 is the paper's recovery step, and a feasible problem ignores rho
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, recovery_fraction=1.0)
+    assert case is CPOCase.INFEASIBLE_RECOVERY
+    torch.testing.assert_close(x, -b)
+    x, case, _ = cpo_step(g, b, -0.5, lambda v: eye @ v, 0.5, cg_iters=2, recovery_fraction=0.6)
+    assert case is CPOCase.CONSTRAINT_CUTS_TRUST_REGION
+    torch.testing.assert_close(x, torch.tensor([0.5, math.sqrt(0.75)], dtype=torch.float64))
+    for bad in (0.0, -0.5, 1.5, math.nan):
+        with pytest.raises(ValueError, match="recovery_fraction"):
+            cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, recovery_fraction=bad)
+
+
 def test_trpo_step_is_sqrt_2delta_over_q_times_hinv_g_and_the_trust_region_optimum():
     rng = np.random.default_rng(8)
     for _ in range(N_PROBLEMS):
@@ -735,13 +780,13 @@ def test_cross_fitted_dual_removes_the_same_sample_term_of_s_and_r():
     assert np.mean(r_cf) == pytest.approx(r_true, abs=0.05 * noise_s)
 
 
-def _solve_halves(h, g_halves, b_halves, c, delta):
+def _solve_halves(h, g_halves, b_halves, c, delta, **options):
     ht = torch.tensor(h)
     g = torch.tensor(0.5 * (g_halves[0] + g_halves[1]))
     b = torch.tensor(0.5 * (b_halves[0] + b_halves[1]))
     halves = tuple(tuple(torch.tensor(v) for v in pair) for pair in (g_halves, b_halves))
     x, case, info = cpo_step(g, b, c, lambda v: ht @ v, delta, cg_iters=2 * len(g),
-                             residual_tol=1e-30, halves=halves)
+                             residual_tol=1e-30, halves=halves, **options)
     return x.numpy(), case, info
 
 
@@ -750,11 +795,13 @@ def test_identical_halves_give_the_plain_step_in_every_case():
     for case in CPOCase:
         if case is CPOCase.TRPO:
             continue
+        partial = case is CPOCase.PARTIAL_RECOVERY
+        options = {"recovery_fraction": 0.7} if partial else {}
         for _ in range(20):
             h, g, b, delta = random_problem(rng)
-            c = c_for_case(case, h, b, delta, rng)
-            x, got, info = _solve_halves(h, (g, g), (b, b), c, delta)
-            x_ref, case_ref, _ = solve(h, g, b, c, delta)
+            c = c_for_case(CPOCase.INFEASIBLE_RECOVERY if partial else case, h, b, delta, rng)
+            x, got, info = _solve_halves(h, (g, g), (b, b), c, delta, **options)
+            x_ref, case_ref, _ = solve_with(h, g, b, c, delta, **options)
             assert got is case_ref is case
             np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=1e-12)
             assert info["s_dual"] == pytest.approx(info["s"]) and info["r_dual"] == pytest.approx(info["r"])

@@ -16,6 +16,13 @@ and Bagnell, AISTATS 2011):
 The log std is untouched, and so are the critics: the CPO+BC training that follows is
 Algorithm 1 from a warm actor. Off by default (``algo.bc_pretrain.rounds=0``); the
 measurement behind it is ``docs/DECISIONS.md``, section 11.
+
+The teacher that drives round 0 and labels every round is pi_E by default
+(``algo.bc_pretrain.teacher=expert``); ``scripted`` and ``lambda2`` take a scripted
+controller of `connav_env.controllers` instead (`connav_rl.expert.ControllerTeacher`), which
+sees the teammates: with ``lambda2`` the student starts from a team that stays connected
+(``docs/DECISIONS.md``, section 13). The BC term of the training that follows still clones
+the run's ``expert``.
 """
 
 from __future__ import annotations
@@ -30,6 +37,9 @@ from torch import nn
 from connav_rl.models import ACTION_KEY, OBS_KEY
 from connav_rl.objectives.cpo import bc_error
 
+TEACHERS = ("expert", "scripted", "lambda2")
+"""The warm start's teachers: the run's BC expert, or a scripted controller (`BCPretrainConfig.teacher`)."""
+
 
 @dataclass
 class BCPretrainConfig:
@@ -41,6 +51,9 @@ class BCPretrainConfig:
         epochs: passes of Adam over the aggregated data after each round.
         lr: Adam's learning rate.
         minibatch: robot samples per Adam step.
+        teacher: who drives round 0 and labels the data, one of `TEACHERS`: ``expert``
+            (the run's BC expert, pi_E), ``scripted`` (`connav_env.controllers.go_to_goal`)
+            or ``lambda2`` (`connav_env.controllers.lambda2_controller`).
     """
 
     rounds: int = 0
@@ -48,6 +61,7 @@ class BCPretrainConfig:
     epochs: int = 4
     lr: float = 1e-3
     minibatch: int = 1024
+    teacher: str = "expert"
 
     def validate(self, prefix: str = "") -> None:
         """Range checks.
@@ -62,6 +76,8 @@ class BCPretrainConfig:
                 raise ValueError(f"{prefix}{name} must be > 0, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"{prefix}lr must be > 0, got {self.lr}")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"{prefix}teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
 
 
 def fit_mean(net: nn.Module, obs: torch.Tensor, labels: torch.Tensor, epochs: int, lr: float,
@@ -112,7 +128,8 @@ def pretrain(actor, expert: nn.Module, env, config: BCPretrainConfig, say=None) 
 
     Args:
         actor: the training actor (`connav_rl.models.make_actor`), changed in place.
-        expert: ``[*, N, D]`` team observations -> ``[*, N, 2]`` expert actions.
+        expert: the teacher, ``[*, N, D]`` team observations -> ``[*, N, 2]`` actions (pi_E
+            or a `connav_rl.expert.ControllerTeacher`; ``config.teacher`` is not read here).
         env: the training env (a `connav_rl.envs.ConnavEnv`).
         config: the rounds, frames per round and the fit.
         say: called with one line per round (e.g. the run's log), if given.
@@ -121,7 +138,7 @@ def pretrain(actor, expert: nn.Module, env, config: BCPretrainConfig, say=None) 
         One record per round: ``round``, ``samples`` (robot observations in the data set),
         ``onpolicy_bc_mse`` (mean `bc_error` of the student on the round's new observations,
         before fitting on them), ``fit_bc_mse`` (the last epoch's loss), the mean
-        deterministic ``student_speed`` and ``expert_speed`` on the new observations,
+        deterministic ``student_speed`` and ``expert_speed`` (the teacher's) on the new observations,
         and ``seconds``.
     """
     from connav_rl.models import policy_net

@@ -116,27 +116,32 @@ class Expert(nn.Module):
         return self.net.act(obs)
 
 
-class ScriptedTeacher(nn.Module):
-    """Experimental BC teacher (not the paper's): the go-to-goal controller, team-aware.
+class ControllerTeacher(nn.Module):
+    """Experimental teacher (not the paper's): a scripted controller of `connav_env.controllers`.
 
-    `connav_env.controllers.go_to_goal` sees each robot's whole observation, teammates
-    included (its weak cohesion term keeps the team together), unlike pi_E, which is blind
-    to them. ``python -m connav_rl.train expert=scripted`` clones it instead of pi_E.
+    The controllers see each robot's whole observation, teammates included, unlike pi_E,
+    which is blind to them: `connav_env.controllers.go_to_goal` keeps the team together by
+    a weak cohesion term (``python -m connav_rl.train expert=scripted`` clones it instead of
+    pi_E), `connav_env.controllers.lambda2_controller` by the lambda2 gradient (the warm
+    start's ``algo.bc_pretrain.teacher=lambda2``).
 
     Args:
         cfg: the environment's constants (team size N, beams, radii, v_max).
+        controller: the function's name in `connav_env.controllers`, called with its defaults.
     """
 
-    def __init__(self, cfg: EnvConfig) -> None:
+    def __init__(self, cfg: EnvConfig, controller: str = "go_to_goal") -> None:
         super().__init__()
+        from connav_env import controllers
+
         self.cfg = cfg
+        self.controller = controller
+        self.act = getattr(controllers, controller)
 
     @torch.no_grad()
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """``[*, N, D]`` raw team observations -> ``[*, N, 2]`` velocities (norm <= v_max)."""
-        from connav_env.controllers import go_to_goal
-
-        action = go_to_goal(obs.detach().cpu().numpy(), self.cfg)
+        action = self.act(obs.detach().cpu().numpy(), self.cfg)
         return torch.as_tensor(action, dtype=obs.dtype)
 
 

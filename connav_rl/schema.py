@@ -208,10 +208,10 @@ def validate_train(cfg) -> None:
         pre.validate(prefix="algo.bc_pretrain.")
     except ValueError as err:
         raise ConfigError(str(err)) from err
-    if pre.rounds and algo.lambda_e <= 0:
+    if pre.rounds and pre.teacher == "expert" and algo.lambda_e <= 0:
         raise ConfigError(f"algo.bc_pretrain.rounds={pre.rounds} needs the BC expert, which "
                           f"algo {algo.name} (lambda_e = {algo.lambda_e}) does not load; set "
-                          f"algo.bc_pretrain.rounds=0")
+                          f"algo.bc_pretrain.rounds=0 or a scripted algo.bc_pretrain.teacher")
     if pre.rounds and pre.frames % cfg.num_envs:  # only a warm start that runs is checked against num_envs
         raise ConfigError(f"algo.bc_pretrain.frames must be a multiple of num_envs "
                           f"({cfg.num_envs}), got {pre.frames}")

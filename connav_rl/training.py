@@ -93,9 +93,9 @@ def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
     update = CPOUpdate.from_config(loss, algo)
     expert = None
     if algo.lambda_e > 0 and cfg.expert == "scripted":  # experimental, not the paper's pi_E
-        from connav_rl.expert import ScriptedTeacher
+        from connav_rl.expert import ControllerTeacher
 
-        expert = ScriptedTeacher(env_cfg)
+        expert = ControllerTeacher(env_cfg)
     elif algo.lambda_e > 0:
         try:
             expert = load_expert(None if cfg.expert == "shipped" else cfg.expert, env_cfg)
@@ -154,12 +154,18 @@ PRETRAIN_FILE = "bc_pretrain.json"
 def pretrain_run(cfg: DictConfig, env, actor, expert, path: Path, log_file: Path) -> list[dict]:
     """The DAgger warm start of a fresh run (``algo.bc_pretrain``); its rounds go to `path` and the log.
 
-    Its team timesteps (``rounds x frames``) are not counted in the run's ``frames``.
+    Its team timesteps (``rounds x frames``) are not counted in the run's ``frames``. The
+    teacher is `expert` (the run's BC expert) or the controller ``algo.bc_pretrain.teacher``
+    names.
     """
     from connav_rl import runlog
     from connav_rl.bc_pretrain import BCPretrainConfig, pretrain
+    from connav_rl.expert import ControllerTeacher
+    from connav_rl.policies import CONTROLLERS
 
     config = BCPretrainConfig(**OmegaConf.to_container(cfg.algo.bc_pretrain))
+    if config.teacher != "expert":
+        expert = ControllerTeacher(env.cfg, CONTROLLERS[config.teacher])
     records = pretrain(actor, expert, env, config, say=lambda line: runlog.say(line, log_file))
     runlog.write_atomic(path, json.dumps({"config": dataclasses.asdict(config), "rounds": records},
                                          indent=1) + "\n")

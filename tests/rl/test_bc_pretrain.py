@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -12,7 +13,7 @@ from connav_env.config import EnvConfig
 from connav_rl import schema, training
 from connav_rl.bc_pretrain import BCPretrainConfig, fit_mean, pretrain
 from connav_rl.envs import ConnavEnv
-from connav_rl.expert import ExpertNet, ScriptedTeacher, save_expert
+from connav_rl.expert import ControllerTeacher, ExpertNet, save_expert
 from connav_rl.models import make_actor
 from connav_rl.objectives.cpo import bc_error
 
@@ -51,7 +52,7 @@ def test_fit_mean_fits_a_network_to_a_known_target(one_torch_thread):
 def test_pretrain_rounds_move_the_mean_towards_the_expert(tmp_path, one_torch_thread):
     torch.manual_seed(0)
     env = ConnavEnv(2, seed=0, n_robots=3, max_cycles=20)
-    expert = ScriptedTeacher(env.cfg)  # a teacher that drives at speed, without trained weights
+    expert = ControllerTeacher(env.cfg)  # a teacher that drives at speed, without trained weights
     actor = make_actor(env.cfg)
     log_std_before = [p.clone() for n, p in actor.named_parameters() if "scale" in n]
     lines: list[str] = []
@@ -94,6 +95,8 @@ def test_a_run_with_the_warm_start_records_its_rounds(tmp_path):
     (["algo.bc_pretrain.rounds=2", "algo.bc_pretrain.frames=100"],
      r"^algo\.bc_pretrain\.frames must be a multiple of num_envs \(16\)"),
     (["algo=cpo", "algo.bc_pretrain.rounds=2"], r"^algo\.bc_pretrain\.rounds=2 needs the BC expert"),
+    (["algo.bc_pretrain.teacher=sac"], r"^algo\.bc_pretrain\.teacher must be one of expert, scripted, lambda2, "
+                                        r"got 'sac'"),
 ])
 def test_bad_warm_start_options_are_named(overrides, message):
     with pytest.raises(schema.ConfigError, match=message):
@@ -102,3 +105,31 @@ def test_bad_warm_start_options_are_named(overrides, message):
 
 def test_the_warm_start_off_does_not_constrain_num_envs():
     schema.validate_train(_compose("num_envs=12", "algo.frames_per_batch=2040"))  # 16384 % 12 != 0
+
+
+def test_a_scripted_teacher_drives_and_labels_the_warm_start(tmp_path, monkeypatch):
+    import connav_rl.bc_pretrain as bc_pretrain
+    from connav_env.controllers import lambda2_controller
+    from connav_rl.policies import CONTROLLERS
+
+    assert bc_pretrain.TEACHERS == ("expert", *CONTROLLERS)  # every controller keyword is a teacher
+    seen = []
+    real = bc_pretrain.pretrain
+
+    def spy(actor, teacher, env, config, say=None):
+        seen.append(teacher)
+        return real(actor, teacher, env, config, say)
+
+    monkeypatch.setattr(bc_pretrain, "pretrain", spy)
+    # algo=cpo loads no BC expert: a scripted teacher needs none
+    cfg = _compose("algo=cpo", *TINY, "total_frames=64", "algo.bc_pretrain.rounds=1",
+                   "algo.bc_pretrain.frames=64", "algo.bc_pretrain.epochs=1", "algo.bc_pretrain.teacher=lambda2")
+    schema.validate_train(cfg)
+    training.run(cfg, tmp_path / "run")
+    (teacher,) = seen
+    assert isinstance(teacher, ControllerTeacher) and teacher.act is lambda2_controller
+    env = ConnavEnv(2, seed=3, n_robots=cfg.n_robots, max_cycles=20)
+    obs = env.reset().get(("agents", "observation"))  # [2, N, D]
+    np.testing.assert_allclose(teacher(obs).numpy(), lambda2_controller(obs.numpy(), env.cfg), rtol=1e-6, atol=1e-7)
+    record = json.loads((tmp_path / "run" / training.PRETRAIN_FILE).read_text())
+    assert record["config"]["teacher"] == "lambda2"

@@ -685,13 +685,13 @@ def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tm
 
 def test_scripted_teacher_labels_the_batch_with_the_go_to_goal_controller(tmp_path, monkeypatch):
     from connav_env.controllers import go_to_goal
-    from connav_rl.expert import ScriptedTeacher
+    from connav_rl.expert import ControllerTeacher
     from connav_rl.objectives.cpo_update import CPOUpdate
 
     cfg = _compose("algo=trpo_bc", "expert=scripted", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=64")
     env, _, _, teacher = training.build(cfg)
-    assert isinstance(teacher, ScriptedTeacher)
+    assert isinstance(teacher, ControllerTeacher)
     seen = []
     real_step = CPOUpdate.step
 

@@ -5,7 +5,9 @@ Usage (repository root): ``python experiments/compare_runs.py --a results/runs/c
 [--evals results/eval results/eval/fast_update] [--out results/diagnostics/<name>.json]``
 
 Per run, the mean of each training-batch metric (``train/*`` of `metrics.jsonl`, the
-stochastic policy) over the updates with ``frames`` in the window, and the per-batch phase
+stochastic policy) over the updates with ``frames`` in the window, the share of all of a run's
+updates whose trust region held no feasible point (``infeasible_share``: `CPOCase` 0, the
+recovery step, or 5, the partial recovery step), and the per-batch phase
 seconds (``time_*``, the update's arithmetic on a machine shared with other jobs: compare
 the groups only when they ran side by side). Per group, the mean and standard deviation
 over runs; per metric, Welch's t statistic of the difference of the group means (|t| well
@@ -38,6 +40,16 @@ def window_mean(rows: list[dict], key: str, lo: int, hi: int) -> float:
     """Mean of ``key`` over the rows with ``lo <= frames <= hi`` (NaN when none has it)."""
     values = [r[key] for r in rows if lo <= r["frames"] <= hi and r.get(key) is not None]
     return statistics.fmean(values) if values else math.nan
+
+
+INFEASIBLE_CASES = (0, 5)
+"""`connav_rl.objectives.CPOCase` values of a step taken where no point of the trust region is feasible."""
+
+
+def infeasible_share(rows: list[dict]) -> float:
+    """Share of a run's updates (rows with ``train/cpo_case``) in `INFEASIBLE_CASES` (NaN when none)."""
+    cases = [r["train/cpo_case"] for r in rows if r.get("train/cpo_case") is not None]
+    return sum(c in INFEASIBLE_CASES for c in cases) / len(cases) if cases else math.nan
 
 
 def welch_t(a: list[float], b: list[float]) -> float:
@@ -81,6 +93,8 @@ def main() -> None:
     rows = {g: [read_rows(run) for run in runs] for g, runs in groups.items()}
     keys = [f"train/{k}" for k in TRAIN_KEYS] + list(PHASE_KEYS)
     per_run = {g: {k: [window_mean(r, k, lo, hi) for r in rows[g]] for k in keys} for g in groups}
+    for g in groups:
+        per_run[g]["infeasible_share"] = [infeasible_share(r) for r in rows[g]]
     result = {"a": [str(p) for p in args.a], "b": [str(p) for p in args.b], "window": [lo, hi],
               "training": compare(per_run["a"], per_run["b"])}
     if args.evals:

@@ -314,7 +314,8 @@ def cpo_step(
 
     Degenerate inputs are handled as in `cpo_dual`; with ``halves``, a violated constraint
     whose cross-fitted ``s~`` is not positive (no cost direction survives the cross-fit)
-    takes the recovery step along the sample ``-H^-1 b``.
+    takes the recovery step along the sample ``-H^-1 b`` (with ``recovery_fraction < 1``:
+    the partial recovery step of the sample ``q``, ``r``, ``s``), flagged ``degenerate``.
 
     Raises:
         ValueError: ``max_kl`` is not a positive finite number, or shapes disagree.
@@ -374,7 +375,11 @@ def cpo_step(
     if b is None:
         return result(*_trpo_coefficients(q, delta, CPOCase.TRPO))
     if halves is not None and c_val > 0.0 and math.isfinite(s) and s > _TINY and not s_dual > _TINY:
-        # no cost direction detectable across the halves: recover along the sample -H^-1 b
+        # no cost direction detectable across the halves: recover along the sample -H^-1 b,
+        # or take the partial recovery step of the sample scalars
+        if recovery_fraction < 1.0 and math.isfinite(q) and q > _TINY and math.isfinite(r):
+            a, e, _, lam, nu, _ = cpo_dual(q, r, s, partial_recovery_target(s, delta, recovery_fraction), delta)
+            return result(a, e, CPOCase.PARTIAL_RECOVERY, lam, nu, True)
         nu = math.sqrt(2.0 * delta / s)
         return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
     a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)

@@ -849,3 +849,22 @@ def test_violated_constraint_without_a_cross_fitted_cost_direction_recovers_alon
     x, case, _ = _solve_halves(h, (g, g), bh, -0.05, 0.01)  # feasible: the TRPO step
     assert case is CPOCase.ENTIRE_TRUST_REGION_FEASIBLE
     np.testing.assert_allclose(x, math.sqrt(2 * 0.01) * g, rtol=1e-9)
+
+
+def test_without_a_cross_fitted_cost_direction_the_partial_recovery_uses_the_sample_scalars():
+    # s~ < 0: the partial step is the optimum of max g.x s.t. b.x <= -rho sqrt(2 delta s), sample b
+    rng = np.random.default_rng(13)
+    n_checked = 0
+    for _ in range(N_PROBLEMS):
+        h, g, b, delta = random_problem(rng)
+        noise = 3.0 * rng.normal(size=len(b))
+        bh = (b + noise, b - noise)  # the same mean b, halves that mostly disagree
+        c = 5.0 * math.sqrt(2 * delta * float(b @ np.linalg.solve(h, b)))
+        x, case, info = _solve_halves(h, (g, g), bh, c, delta, recovery_fraction=0.5)
+        if not info["s_dual"] < 0:
+            continue
+        n_checked += 1
+        assert case is CPOCase.PARTIAL_RECOVERY and info["degenerate"] == 1.0
+        target = 0.5 * math.sqrt(2 * delta * float(b @ np.linalg.solve(h, b)))
+        assert rel_err(x, slsqp(g, h, delta, linear=(b, target))) <= REL_TOL
+    assert n_checked >= 0.3 * N_PROBLEMS

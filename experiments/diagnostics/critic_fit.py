@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--as-trained", action="store_true", help="only the run's critics, no refits")
     parser.add_argument("--tag", default="", help="prefix of the run name in the output file")
     args = parser.parse_args()
-    from trained_run import explained_variance, fresh_batches, load_run  # this directory is on sys.path
+    from trained_run import centred_explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4242)
@@ -57,7 +57,7 @@ def main() -> None:
     rows = []
     for name, (critic, vkey, tkey) in critics.items():
         with torch.no_grad():
-            ev = explained_variance(loss._values(critic, vkey, held), held.get(tkey))
+            ev = centred_explained_variance(loss._values(critic, vkey, held), held.get(tkey))
         rows.append({"critic": name, "recipe": "as trained", "ev_held_out": ev})
         print(json.dumps(rows[-1]), flush=True)
         for iters, k in () if args.as_trained else RECIPES:
@@ -76,8 +76,8 @@ def main() -> None:
                 rows.append({
                     "critic": name, "recipe": f"({iters}, {k})", "iters": iters, "batches": k,
                     "forwards": len(forwards), "fit_s": fit_s,
-                    "ev_fit": explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
-                    "ev_held_out": explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
+                    "ev_fit": centred_explained_variance(loss._values(fitted, vkey, data), data.get(tkey)),
+                    "ev_held_out": centred_explained_variance(loss._values(fitted, vkey, held), held.get(tkey))})
             print(json.dumps(rows[-1]), flush=True)
     target = OUT_DIR / f"critics_{args.tag + '_' if args.tag else ''}{run.name}.json"
     target.write_text(json.dumps({"run": str(run), "batches": args.batches, "held_out": args.held_out,

@@ -57,6 +57,10 @@ def fresh_batches(cfg, env, loss, n_batches: int) -> list:
     return batches
 
 
-def explained_variance(prediction, target) -> float:
-    """``1 - Var(target - prediction) / Var(target)`` over all entries."""
+def centred_explained_variance(prediction, target) -> float:
+    """``1 - Var(target - prediction) / Var(target)`` over all entries (OpenAI baselines' definition).
+
+    A constant offset of the prediction is not counted as error, unlike the R^2 of
+    `connav_rl.objectives.cpo_update.explained_variance` (the training log's ``ev_*``).
+    """
     return float(1 - (target - prediction).var() / target.var())

@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--held-out", type=int, default=2)
     args = parser.parse_args()
-    from trained_run import explained_variance, fresh_batches, load_run  # this directory is on sys.path
+    from trained_run import centred_explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4242)
@@ -69,8 +69,8 @@ def main() -> None:
     rows = []
 
     def add(name: str, pred_fit, pred_held, **extra) -> None:
-        rows.append({"model": name, "ev_fit": None if pred_fit is None else explained_variance(pred_fit, y_fit),
-                     "ev_held_out": explained_variance(pred_held, y_held), **extra})
+        rows.append({"model": name, "ev_fit": None if pred_fit is None else centred_explained_variance(pred_fit, y_fit),
+                     "ev_held_out": centred_explained_variance(pred_held, y_held), **extra})
         print(json.dumps(rows[-1]), flush=True)
 
     layout = obs_layout(cfg.n_robots, env.cfg.n_beams)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from connav_rl.reporting import Run, algo_label, group_runs, seed_band
+from connav_rl.reporting import Run, algo_label, curve_groups, seed_band
 
 ALGO_COLOURS = {"cpo": "tab:blue", "trpo_bc": "tab:orange", "cpo_bc": "tab:green", "trpo_lag_bc": "tab:red"}
 
@@ -23,6 +23,13 @@ CONNECTIVITY_THRESHOLD = 0.0
 VALIDATION_PANELS = (("success_rate", "success rate"), ("connectivity_rate", "connectivity rate"),
                      ("connected_success_rate", "connected-success rate"))
 """(validation.jsonl key, panel title) of the validation figure."""
+
+
+def group_label(algo: str, n: int, d: float | None, n_seeds: int, show_size: bool) -> str:
+    """A curve's legend entry: ``CPO+BC (N=3), d = 0.02, 2 seeds`` (size and d only when they tell groups apart)."""
+    size = f" (N={n})" if show_size else ""
+    threshold = "" if d is None else f", d = {d:g}"
+    return f"{algo_label(algo)}{size}{threshold}, {n_seeds} seed" + ("s" if n_seeds != 1 else "")
 
 
 def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
@@ -40,21 +47,21 @@ def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
 
     fig = Figure(figsize=(12.0, 3.8), dpi=120, layout="constrained")
     axes = fig.subplots(1, len(VALIDATION_PANELS), sharey=True)
-    groups = group_runs(runs)
-    several_sizes = len({n for _, n in groups}) > 1
+    groups = curve_groups(runs)
+    several_sizes = len({n for _, n, _ in groups}) > 1
+    several_d = any(d is not None for _, _, d in groups)
     for ax, (key, title) in zip(axes, VALIDATION_PANELS):
-        for (algo, n), members in groups.items():
+        for (algo, n, d), members in groups.items():
             x, mean, std = seed_band(members, key)
-            label = algo_label(algo) + (f" (N={n})" if several_sizes else "") + f", {len(members)} seed" + (
-                "s" if len(members) != 1 else "")
-            colour = ALGO_COLOURS.get(algo) if not several_sizes else None
+            label = group_label(algo, n, d, len(members), several_sizes)
+            colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
             (line,) = ax.plot(x, mean, marker=".", label=label, color=colour, lw=1.5)
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
         ax.set_title(title)
         ax.set_xlabel("timesteps")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         ax.set_ylim(0.0, 1.0)
-    sizes = ", ".join(map(str, sorted({n for _, n in groups})))
+    sizes = ", ".join(map(str, sorted({n for _, n, _ in groups})))
     axes[0].set_ylabel(f"deterministic, validation maps ({sizes} robots)")
     axes[0].legend(fontsize=8)
     return _save(fig, out)
@@ -62,7 +69,7 @@ def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
 
 def plot_curves(runs: Sequence[Run], key: str, out: str | Path, ylabel: str, window: int = 10,
                 thresholds: Sequence[float] = ()) -> Path:
-    """One learning-curve figure: a mean line and std band per (algo, n_robots) group.
+    """One learning-curve figure: a mean line and std band per (algo, n_robots[, d]) group (`curve_groups`).
 
     Args:
         runs: the runs.
@@ -76,20 +83,20 @@ def plot_curves(runs: Sequence[Run], key: str, out: str | Path, ylabel: str, win
         The path written.
     """
     fig, ax = _figure()
-    groups = group_runs(runs)
-    several_sizes = len({n for _, n in groups}) > 1
-    for (algo, n), members in groups.items():
+    groups = curve_groups(runs)
+    several_sizes = len({n for _, n, _ in groups}) > 1
+    several_d = any(d is not None for _, _, d in groups)
+    for (algo, n, d), members in groups.items():
         x, mean, std = seed_band(members, key, window)
-        label = algo_label(algo) + (f" (N={n})" if several_sizes else "") + f", {len(members)} seed" + (
-            "s" if len(members) != 1 else "")
-        colour = ALGO_COLOURS.get(algo) if not several_sizes else None
+        label = group_label(algo, n, d, len(members), several_sizes)
+        colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
         (line,) = ax.plot(x, mean, label=label, color=colour, lw=1.5)
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
     for d in thresholds:
         ax.axhline(d, color="black", ls="--", lw=1.2, label=f"threshold d = {d:g}")
     ax.set_xlabel("timesteps")
     ax.set_ylabel(ylabel)
-    sizes = sorted({n for _, n in groups})
+    sizes = sorted({n for _, n, _ in groups})
     ax.set_title(f"{', '.join(map(str, sizes))} robots, smoothed over {window} updates")
     ax.legend(fontsize=8)
     return _save(fig, out)

@@ -245,6 +245,25 @@ def group_runs(runs: Sequence[Run]) -> dict[tuple[str, int], list[Run]]:
     return {k: sorted(groups[k], key=lambda r: r.seed) for k in sorted(groups, key=_algo_key)}
 
 
+def curve_groups(runs: Sequence[Run]) -> dict[tuple[str, int, float | None], list[Run]]:
+    """`group_runs`, with the constrained groups split by threshold d when the runs hold several.
+
+    Returns:
+        ``(algo, n_robots, d)`` -> runs, where d is the members' ``cost_limit`` for a
+        constrained group when the constrained runs do not all share one d, else None; in
+        `group_runs` order, then by d.
+    """
+    several = len({r.cost_limit for r in runs if r.constrained}) > 1
+    out: dict[tuple[str, int, float | None], list[Run]] = {}
+    for (algo, n), members in group_runs(runs).items():
+        if not (several and members[0].constrained):
+            out[(algo, n, None)] = members
+            continue
+        for d in sorted({r.cost_limit for r in members}):
+            out[(algo, n, d)] = [r for r in members if r.cost_limit == d]
+    return out
+
+
 def _algo_key(key) -> tuple:
     algo, *rest = key if isinstance(key, tuple) else (key,)
     if algo in ALGO_ORDER:

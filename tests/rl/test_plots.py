@@ -159,3 +159,29 @@ def test_table_refuses_duplicates_and_mixed_maps(tmp_path):
     assert "different maps" in _error(["table", str(a), str(c)])
     (tmp_path / "bad.json").write_text("{}")
     assert "not an evaluation JSON" in _error(["table", str(tmp_path / "bad.json")])
+
+
+def test_curves_keep_runs_of_different_thresholds_apart(tmp_path):
+    for root, d in (("a", 0.1), ("b", 0.02)):
+        for seed in range(2):
+            _run(tmp_path / root, "cpo_bc", 3, seed, [1.0, 2.0], [0.1, 0.1], constrained=True, cost_limit=d)
+    _run(tmp_path / "a", "trpo_bc", 3, 0, [1.0, 2.0], [0.3, 0.4], constrained=False, cost_limit=0.1)
+    runs = [reporting.read_run(p) for p in reporting.find_run_dirs([tmp_path / "a", tmp_path / "b"])]
+    groups = reporting.curve_groups(runs)
+    assert list(groups) == [("trpo_bc", 3, None), ("cpo_bc", 3, 0.02), ("cpo_bc", 3, 0.1)]
+    assert [r.cost_limit for r in groups[("cpo_bc", 3, 0.02)]] == [0.02, 0.02]
+    assert [r.seed for r in groups[("cpo_bc", 3, 0.1)]] == [0, 1]
+    # one threshold: the groups of group_runs, unsplit
+    one = [r for r in runs if r.cost_limit == 0.1]
+    assert list(reporting.curve_groups(one)) == [(a, n, None) for a, n in reporting.group_runs(one)]
+    b = tmp_path / "b.png"
+    plots.main(["curves", str(tmp_path / "a"), str(tmp_path / "b"), "--out-reward", str(tmp_path / "a.png"),
+                "--out-cost", str(b)])
+    assert b.read_bytes()[:8] == PNG
+
+
+def test_group_labels_by_hand():
+    from connav_rl.figures import group_label
+
+    assert group_label("cpo_bc", 3, 0.02, 2, False) == "CPO+BC, d = 0.02, 2 seeds"
+    assert group_label("trpo_bc", 4, None, 1, True) == "TRPO+BC (N=4), 1 seed"

@@ -127,16 +127,25 @@ class ControllerTeacher(nn.Module):
 
     Args:
         cfg: the environment's constants (team size N, beams, radii, v_max).
-        controller: the function's name in `connav_env.controllers`, called with its defaults.
+        controller: the function's name in `connav_env.controllers`, one of the values of
+            `connav_rl.policies.CONTROLLERS` (``go_to_goal``, ``lambda2_controller``), called
+            with its defaults.
+
+    Raises:
+        ValueError: ``controller`` names no such controller.
     """
 
     def __init__(self, cfg: EnvConfig, controller: str = "go_to_goal") -> None:
         super().__init__()
         from connav_env import controllers
+        from connav_rl.policies import CONTROLLERS
 
+        if controller not in CONTROLLERS.values():
+            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS.values())}, got {controller!r}")
         self.cfg = cfg
         self.controller = controller
         self.act = getattr(controllers, controller)
+        """``(obs [..., D], cfg) -> actions [..., 2]``: the controller function itself."""
 
     @torch.no_grad()
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

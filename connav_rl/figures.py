@@ -33,7 +33,7 @@ def group_label(algo: str, n: int, d: float | None, n_seeds: int, show_size: boo
 
 
 def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
-    """The validation figure: one panel per `VALIDATION_PANELS` metric, a band per (algo, N) group.
+    """The validation figure: one panel per `VALIDATION_PANELS` metric, a band per `curve_groups` group.
 
     Args:
         runs: runs from `read_validation`.

@@ -2,7 +2,8 @@
 
 * Runs: `find_run_dirs`, `read_run` (``config.yaml`` + ``metrics.jsonl`` of
   ``python -m connav_rl.train``), `read_validation` (its ``validation.jsonl``),
-  `drop_continued`, `group_runs`, and the curves' numbers `series`, `smooth`, `seed_band`.
+  `drop_continued`, `group_runs` (`curve_groups` splits them by threshold d), and the
+  curves' numbers `series`, `smooth`, `seed_band`.
 * Evaluations: `read_evals` (JSONs of ``python -m connav_rl.evaluate``), `aggregate`
   (mean +- std over seeds per algorithm and team size), `format_table` and `table_block`
   (the markdown table beside the paper's Table III), `replace_between_markers`.
@@ -254,13 +255,14 @@ def curve_groups(runs: Sequence[Run]) -> dict[tuple[str, int, float | None], lis
         `group_runs` order, then by d.
     """
     several = len({r.cost_limit for r in runs if r.constrained}) > 1
+
+    def threshold(run: Run) -> float | None:
+        return run.cost_limit if several and run.constrained else None
+
     out: dict[tuple[str, int, float | None], list[Run]] = {}
     for (algo, n), members in group_runs(runs).items():
-        if not (several and members[0].constrained):
-            out[(algo, n, None)] = members
-            continue
-        for d in sorted({r.cost_limit for r in members}):
-            out[(algo, n, d)] = [r for r in members if r.cost_limit == d]
+        for d in sorted({threshold(r) for r in members}, key=lambda v: (v is not None, v or 0.0)):
+            out[(algo, n, d)] = [r for r in members if threshold(r) == d]
     return out
 
 

@@ -20,6 +20,10 @@ maximum over nu is ``nu = (lam c + r)_+ / s``. Achiam et al. write the same form
 g and r are ours with the opposite sign: feeding a reward gradient into the textbook
 formula is exactly the bug the tests guard against.
 
+When no point of the trust region satisfies the constraint, ``recovery_fraction`` rho < 1
+(experimental, not in the paper) replaces the recovery step by the LQCLP solution with
+``c`` lowered to ``rho sqrt(2 delta s)`` (`partial_recovery_target`).
+
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, "Constrained Policy Optimization",
 ICML 2017 (section 6.1 and appendix 10.2, Theorem 2; feasibility recovery, section 6.2);
 J. Schulman et al., "Trust Region Policy Optimization", ICML 2015 (appendix C);
@@ -30,6 +34,7 @@ line-search acceptance rule).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -376,13 +381,18 @@ def cpo_step(
         return result(*_trpo_coefficients(q, delta, CPOCase.TRPO))
     if halves is not None and c_val > 0.0 and math.isfinite(s) and s > _TINY and not s_dual > _TINY:
         # no cost direction detectable across the halves: recover along the sample -H^-1 b,
-        # or take the partial recovery step of the sample scalars
-        if recovery_fraction < 1.0 and math.isfinite(q) and q > _TINY and math.isfinite(r):
-            a, e, _, lam, nu, _ = cpo_dual(q, r, s, partial_recovery_target(s, delta, recovery_fraction), delta)
-            return result(a, e, CPOCase.PARTIAL_RECOVERY, lam, nu, True)
+        # or with rho < 1 solve the problem of the sample scalars (partial recovery if infeasible)
+        if recovery_fraction < 1.0:
+            a, e, case, lam, nu, _ = cpo_dual(q, r, s, c_val, delta, recovery_fraction)
+            return result(a, e, case, lam, nu, True)
         nu = math.sqrt(2.0 * delta / s)
         return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
     a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
+    if halves is not None and case == CPOCase.PARTIAL_RECOVERY and not a * r + e * s < 0.0:
+        # the cross-fitted partial step would not lower the sample cost model, which the line
+        # search requires of an infeasible policy: take the sample scalars' partial step
+        a, e, case, lam, nu, _ = cpo_dual(q, r, s, c_val, delta, recovery_fraction)
+        degenerate = True
     if case == CPOCase.INFEASIBLE_RECOVERY and e:
         e = -math.sqrt(2.0 * delta / s)  # the recovery step fills the trust region exactly
     return result(a, e, case, lam, nu, degenerate)
@@ -423,8 +433,17 @@ def _trpo_coefficients(q: float, delta: float, case: CPOCase, degenerate: bool =
 
 
 def check_recovery_fraction(recovery_fraction: float, name: str = "recovery_fraction") -> None:
-    """Raise ValueError naming ``name`` unless ``0 < recovery_fraction <= 1``."""
-    if not (isinstance(recovery_fraction, (int, float)) and 0.0 < recovery_fraction <= 1.0):
+    """Check the partial recovery share rho.
+
+    Args:
+        recovery_fraction: rho, a real number (not a bool).
+        name: how the message names it (e.g. ``"algo.recovery_fraction"``).
+
+    Raises:
+        ValueError: naming ``name``, unless ``0 < recovery_fraction <= 1``.
+    """
+    real = isinstance(recovery_fraction, numbers.Real) and not isinstance(recovery_fraction, bool)
+    if not (real and 0.0 < recovery_fraction <= 1.0):
         raise ValueError(f"{name} must be in (0, 1], got {recovery_fraction!r}")
 
 
@@ -457,7 +476,19 @@ def cpo_dual(q: float, r: float, s: float, c: float, delta: float,
     When no point of the trust region is feasible (``c > sqrt(2 delta s)``) the step is the
     paper's recovery step, or with ``recovery_fraction`` rho < 1 (and a reward direction,
     ``q > 0``) the dual solution of the relaxed problem whose violation is
-    `partial_recovery_target` (`CPOCase.PARTIAL_RECOVERY`).
+    `partial_recovery_target` (`CPOCase.PARTIAL_RECOVERY`; ``lam`` and ``nu`` are then those
+    of the relaxed problem).
+
+    Args:
+        q: ``g.H^-1.g``.
+        r: ``g.H^-1.b``.
+        s: ``b.H^-1.b``.
+        c: ``J_c - d``.
+        delta: trust-region size.
+        recovery_fraction: rho in (0, 1] (see above).
+
+    Raises:
+        ValueError: ``recovery_fraction`` is not in (0, 1].
 
     Degenerate inputs, never a division by zero: ``q <= 1e-12`` (no reward direction)
     gives ``x = 0`` when the policy is feasible and the smallest step onto the constraint
@@ -468,6 +499,7 @@ def cpo_dual(q: float, r: float, s: float, c: float, delta: float,
     Returns:
         ``(a, e, case, lam, nu, degenerate)``.
     """
+    check_recovery_fraction(recovery_fraction)
     q_ok = math.isfinite(q) and q > _TINY
     if not (math.isfinite(s) and math.isfinite(r) and math.isfinite(q)):
         case = CPOCase.INFEASIBLE_RECOVERY if c > 0 else CPOCase.ENTIRE_TRUST_REGION_FEASIBLE
@@ -482,9 +514,11 @@ def cpo_dual(q: float, r: float, s: float, c: float, delta: float,
 
     if c > 0.0 and b_coef <= 0.0 and recovery_fraction < 1.0 and q_ok:
         # Partial recovery: the feasible-recovery solution of c' = rho sqrt(2 delta s) < c.
-        a, e, _, lam, nu, degenerate = cpo_dual(q, r, s, partial_recovery_target(s, delta, recovery_fraction),
-                                                delta)
-        return a, e, CPOCase.PARTIAL_RECOVERY, lam, nu, degenerate
+        a, e, case, lam, nu, degenerate = cpo_dual(q, r, s, partial_recovery_target(s, delta, recovery_fraction),
+                                                   delta)
+        if case != CPOCase.INFEASIBLE_RECOVERY:  # rho so near 1 that c' rounds onto the region's edge
+            case = CPOCase.PARTIAL_RECOVERY
+        return a, e, case, lam, nu, degenerate
     if c > 0.0 and b_coef <= 0.0:
         # Infeasible recovery (Achiam et al. 2017, sec. 6.2): x = -sqrt(2 delta / s) H^-1 b.
         nu = math.sqrt(2.0 * delta / s)

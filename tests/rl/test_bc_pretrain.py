@@ -133,3 +133,5 @@ def test_a_scripted_teacher_drives_and_labels_the_warm_start(tmp_path, monkeypat
     np.testing.assert_allclose(teacher(obs).numpy(), lambda2_controller(obs.numpy(), env.cfg), rtol=1e-6, atol=1e-7)
     record = json.loads((tmp_path / "run" / training.PRETRAIN_FILE).read_text())
     assert record["config"]["teacher"] == "lambda2"
+    with pytest.raises(ValueError, match="^controller must be one of go_to_goal, lambda2_controller, got 'lambda2'"):
+        ControllerTeacher(env.cfg, "lambda2")  # the keyword is not the function's name

@@ -539,6 +539,13 @@ def test_partial_recovery_by_hand_and_its_argument_checks():
     for bad in (0.0, -0.5, 1.5, math.nan):
         with pytest.raises(ValueError, match="recovery_fraction"):
             cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, recovery_fraction=bad)
+    # halves b +- (0, 3) (s~ < 0) with c = 0.3 < sqrt(2 delta s) = 1: the sample problem is
+    # feasible, so the step is its feasible recovery, b.x = -0.3, not a partial step
+    up = torch.tensor([0.0, 3.0], dtype=torch.float64)
+    halves = ((g, g), (b + up, b - up))
+    x, case, info = cpo_step(g, b, 0.3, lambda v: eye @ v, 0.5, cg_iters=2, halves=halves, recovery_fraction=0.7)
+    assert case is CPOCase.FEASIBLE_RECOVERY and info["s_dual"] < 0
+    assert float(b @ x) == pytest.approx(-0.3)
 
 
 def test_trpo_step_is_sqrt_2delta_over_q_times_hinv_g_and_the_trust_region_optimum():
@@ -868,3 +875,42 @@ def test_without_a_cross_fitted_cost_direction_the_partial_recovery_uses_the_sam
         target = 0.5 * math.sqrt(2 * delta * float(b @ np.linalg.solve(h, b)))
         assert rel_err(x, slsqp(g, h, delta, linear=(b, target))) <= REL_TOL
     assert n_checked >= 0.3 * N_PROBLEMS
+
+
+def test_partial_recovery_with_noisy_halves_lowers_the_sample_cost_model_or_is_not_taken():
+    # the line search of an infeasible policy demands a lower cost surrogate: every partial
+    # step must predict one in the sample model, and a sample-feasible problem is case 1
+    from connav_rl.objectives.trust_region import cpo_dual
+
+    rng = np.random.default_rng(14)
+    cases = set()
+    n_rescued = 0  # cross-fitted partial steps that would have raised the sample cost model
+    for _ in range(3 * N_PROBLEMS):
+        h, g, b, delta = random_problem(rng)
+        gh = (g + 3.0 * rng.normal(size=len(g)), g + 3.0 * rng.normal(size=len(g)))
+        bh = (b + 3.0 * rng.normal(size=len(b)), b + 3.0 * rng.normal(size=len(b)))
+        boundary = math.sqrt(2 * delta * float(b @ np.linalg.solve(h, b)))
+        c = float(rng.uniform(0.05, 4.0)) * boundary
+        x, case, info = _solve_halves(h, gh, bh, c, delta, recovery_fraction=0.7)
+        cases.add(case)
+        if info["s_dual"] > 0:
+            a, e, cross_case, *_ = cpo_dual(info["q"], info["r_dual"], info["s_dual"], c, delta, 0.7)
+            n_rescued += cross_case is CPOCase.PARTIAL_RECOVERY and not a * info["r"] + e * info["s"] < 0
+        assert 0.5 * x @ h @ x <= delta * (1 + 1e-9)
+        if case is CPOCase.PARTIAL_RECOVERY:
+            assert info["predicted_cost_change"] < 0
+            bm = 0.5 * (bh[0] + bh[1])
+            assert bm @ x == pytest.approx(info["predicted_cost_change"], rel=1e-6, abs=1e-12)
+        if info["degenerate"] and info["s_dual"] <= 0:  # the sample scalars' problem, case by case
+            assert case is cpo_dual(info["q"], info["r"], info["s"], c, delta, 0.7)[2]
+    assert {CPOCase.PARTIAL_RECOVERY, CPOCase.FEASIBLE_RECOVERY} <= cases
+    assert n_rescued >= 1
+
+
+def test_cpo_dual_checks_the_recovery_fraction():
+    from connav_rl.objectives.trust_region import cpo_dual
+
+    for bad in (0.0, 1.5, True, "0.5"):
+        with pytest.raises(ValueError, match="recovery_fraction must be in"):
+            cpo_dual(1.0, 0.1, 1.0, 5.0, 0.01, bad)
+    assert cpo_dual(1.0, 0.1, 1.0, 5.0, 0.01, np.float32(0.5))[2] is CPOCase.PARTIAL_RECOVERY

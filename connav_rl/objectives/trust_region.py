@@ -320,7 +320,8 @@ def cpo_step(
     Degenerate inputs are handled as in `cpo_dual`; with ``halves``, a violated constraint
     whose cross-fitted ``s~`` is not positive (no cost direction survives the cross-fit)
     takes the recovery step along the sample ``-H^-1 b`` (with ``recovery_fraction < 1``:
-    the partial recovery step of the sample ``q``, ``r``, ``s``), flagged ``degenerate``.
+    `cpo_dual` of the sample ``q``, ``r``, ``s``), flagged ``degenerate``; so does a
+    cross-fitted partial step that would not lower the sample cost model ``b.x``.
 
     Raises:
         ValueError: ``max_kl`` is not a positive finite number, or shapes disagree.

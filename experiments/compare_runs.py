@@ -7,7 +7,9 @@ Usage (repository root): ``python experiments/compare_runs.py --a results/runs/c
 Per run, the mean of each training-batch metric (``train/*`` of `metrics.jsonl`, the
 stochastic policy) over the updates with ``frames`` in the window, the share of all of a run's
 updates whose trust region held no feasible point (``infeasible_share``: `CPOCase` 0, the
-recovery step, or 5, the partial recovery step), and the per-batch phase
+recovery step, or 5, the partial recovery step), the share of them whose cross-fitted
+``s~`` was not positive (``undetected_cost_share``: the two halves of the batch disagreed on
+the cost direction), and the per-batch phase
 seconds (``time_*``, the update's arithmetic on a machine shared with other jobs: compare
 the groups only when they ran side by side). Per group, the mean and standard deviation
 over runs; per metric, Welch's t statistic of the difference of the group means (|t| well
@@ -50,6 +52,12 @@ def infeasible_share(rows: list[dict]) -> float:
     """Share of a run's updates (rows with ``train/cpo_case``) in `INFEASIBLE_CASES` (NaN when none)."""
     cases = [r["train/cpo_case"] for r in rows if r.get("train/cpo_case") is not None]
     return sum(c in INFEASIBLE_CASES for c in cases) / len(cases) if cases else math.nan
+
+
+def undetected_cost_share(rows: list[dict]) -> float:
+    """Share of a run's updates (rows with ``train/s_dual``) whose cross-fitted ``s~ <= 0`` (NaN when none)."""
+    values = [r["train/s_dual"] for r in rows if r.get("train/s_dual") is not None]
+    return sum(v <= 0 for v in values) / len(values) if values else math.nan
 
 
 def welch_t(a: list[float], b: list[float]) -> float:
@@ -95,6 +103,7 @@ def main() -> None:
     per_run = {g: {k: [window_mean(r, k, lo, hi) for r in rows[g]] for k in keys} for g in groups}
     for g in groups:
         per_run[g]["infeasible_share"] = [infeasible_share(r) for r in rows[g]]
+        per_run[g]["undetected_cost_share"] = [undetected_cost_share(r) for r in rows[g]]
     result = {"a": [str(p) for p in args.a], "b": [str(p) for p in args.b], "window": [lo, hi],
               "training": compare(per_run["a"], per_run["b"])}
     if args.evals:

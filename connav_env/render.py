@@ -15,6 +15,7 @@ extra: it is imported inside the functions, so ``import connav_env`` never needs
 from __future__ import annotations
 
 import colorsys
+import os
 import warnings
 from collections.abc import Iterable
 from os import PathLike
@@ -375,6 +376,11 @@ def save_gif(frames: Iterable[np.ndarray], path: str | PathLike, fps: float = 10
         raise ValueError(f"frames must all have one shape [H, W, 3], got {shapes}")
     images = [Image.fromarray(a) for a in arrays]
     path = Path(path)
-    images[0].save(path, save_all=True, append_images=images[1:],
-                   duration=max(1, round(1000.0 / fps)), loop=0)
+    tmp = path.with_name(path.name + ".tmp")  # written whole, then renamed: no half GIF at `path`
+    try:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(1, round(1000.0 / fps)), loop=0)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path

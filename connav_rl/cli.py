@@ -10,8 +10,10 @@ OmegaConf error into that line. The commands (`connav_rl.train`, `connav_rl.trai
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from hydra.errors import HydraException, MissingConfigException
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
@@ -49,14 +51,28 @@ def run_job(run: Callable, cfg) -> None:
     """Run ``run(cfg, <the Hydra job's output dir>)``; a `ConfigError` exits with one line.
 
     The error is caught inside the job: raised out of it, Hydra would first print its own
-    "Error executing job" line.
+    "Error executing job" line. A refused resume also takes back the record Hydra wrote for
+    it (`drop_resume_record`).
     """
     from hydra.core.hydra_config import HydraConfig
 
+    hydra_cfg = HydraConfig.get()
     try:
-        run(cfg, HydraConfig.get().runtime.output_dir)
+        run(cfg, hydra_cfg.runtime.output_dir)
     except ConfigError as err:
+        drop_resume_record(hydra_cfg.runtime.output_dir, hydra_cfg.output_subdir)
         sys.exit(f"error: {err}")
+
+
+def drop_resume_record(output_dir: str, output_subdir: str | None) -> None:
+    """Remove the ``.hydra/resume-<stamp>`` record Hydra wrote before a resume that was refused.
+
+    A refused resume leaves the run directory as it was (`connav_rl.schema.resume_output_subdir`
+    names the record); any other Hydra record is kept.
+    """
+    sub = Path(output_subdir or "")
+    if sub.parent == Path(".hydra") and sub.name.startswith("resume-"):
+        shutil.rmtree(Path(output_dir) / sub, ignore_errors=True)
 
 
 def cli(main: Callable[[], None]) -> None:

@@ -32,6 +32,23 @@ def group_label(algo: str, n: int, d: float | None, n_seeds: int, show_size: boo
     return f"{algo_label(algo)}{size}{threshold}, {n_seeds} seed" + ("s" if n_seeds != 1 else "")
 
 
+def _draw_bands(ax, groups: dict[tuple[str, int, float | None], list[Run]], key: str, window: int,
+                marker: str | None = None) -> None:
+    """A mean line and a +- std band of ``key`` per `curve_groups` group on ``ax``.
+
+    Colours follow the approach (`ALGO_COLOURS`) while the groups differ in the approach
+    only; with several team sizes or thresholds matplotlib's cycle tells them apart.
+    """
+    several_sizes = len({n for _, n, _ in groups}) > 1
+    several_d = any(d is not None for _, _, d in groups)
+    for (algo, n, d), members in groups.items():
+        x, mean, std = seed_band(members, key, window)
+        label = group_label(algo, n, d, len(members), several_sizes)
+        colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
+        (line,) = ax.plot(x, mean, marker=marker, label=label, color=colour, lw=1.5)
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+
+
 def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
     """The validation figure: one panel per `VALIDATION_PANELS` metric, a band per `curve_groups` group.
 
@@ -48,15 +65,8 @@ def plot_validation(runs: Sequence[Run], out: str | Path) -> Path:
     fig = Figure(figsize=(12.0, 3.8), dpi=120, layout="constrained")
     axes = fig.subplots(1, len(VALIDATION_PANELS), sharey=True)
     groups = curve_groups(runs)
-    several_sizes = len({n for _, n, _ in groups}) > 1
-    several_d = any(d is not None for _, _, d in groups)
     for ax, (key, title) in zip(axes, VALIDATION_PANELS):
-        for (algo, n, d), members in groups.items():
-            x, mean, std = seed_band(members, key)
-            label = group_label(algo, n, d, len(members), several_sizes)
-            colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
-            (line,) = ax.plot(x, mean, marker=".", label=label, color=colour, lw=1.5)
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+        _draw_bands(ax, groups, key, window=1, marker=".")
         ax.set_title(title)
         ax.set_xlabel("timesteps")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
@@ -84,14 +94,7 @@ def plot_curves(runs: Sequence[Run], key: str, out: str | Path, ylabel: str, win
     """
     fig, ax = _figure()
     groups = curve_groups(runs)
-    several_sizes = len({n for _, n, _ in groups}) > 1
-    several_d = any(d is not None for _, _, d in groups)
-    for (algo, n, d), members in groups.items():
-        x, mean, std = seed_band(members, key, window)
-        label = group_label(algo, n, d, len(members), several_sizes)
-        colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
-        (line,) = ax.plot(x, mean, label=label, color=colour, lw=1.5)
-        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.25, lw=0)
+    _draw_bands(ax, groups, key, window)
     for d in thresholds:
         ax.axhline(d, color="black", ls="--", lw=1.2, label=f"threshold d = {d:g}")
     ax.set_xlabel("timesteps")

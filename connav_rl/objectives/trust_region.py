@@ -380,20 +380,23 @@ def cpo_step(
 
     if b is None:
         return result(*_trpo_coefficients(q, delta, CPOCase.TRPO))
+
+    def sample_dual() -> tuple[float, float, CPOCase, float, float, bool]:
+        """The dual of the one-batch scalars (the fallbacks below), flagged degenerate."""
+        return (*cpo_dual(q, r, s, c_val, delta, recovery_fraction)[:5], True)
+
     if halves is not None and c_val > 0.0 and math.isfinite(s) and s > _TINY and not s_dual > _TINY:
         # no cost direction detectable across the halves: recover along the sample -H^-1 b,
         # or with rho < 1 solve the problem of the sample scalars (partial recovery if infeasible)
         if recovery_fraction < 1.0:
-            a, e, case, lam, nu, _ = cpo_dual(q, r, s, c_val, delta, recovery_fraction)
-            return result(a, e, case, lam, nu, True)
+            return result(*sample_dual())
         nu = math.sqrt(2.0 * delta / s)
         return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
     a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
     if halves is not None and case == CPOCase.PARTIAL_RECOVERY and not a * r + e * s < 0.0:
         # the cross-fitted partial step would not lower the sample cost model, which the line
         # search requires of an infeasible policy: take the sample scalars' partial step
-        a, e, case, lam, nu, _ = cpo_dual(q, r, s, c_val, delta, recovery_fraction)
-        degenerate = True
+        a, e, case, lam, nu, degenerate = sample_dual()
     if case == CPOCase.INFEASIBLE_RECOVERY and e:
         e = -math.sqrt(2.0 * delta / s)  # the recovery step fills the trust region exactly
     return result(a, e, case, lam, nu, degenerate)

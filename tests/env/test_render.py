@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import PIL  # noqa: F401  (the render extra; installed by the README test command)
@@ -160,6 +161,24 @@ def test_save_gif(tmp_path):
         save_gif([], tmp_path / "b.gif")
     with pytest.raises(ValueError):
         save_gif([frames[0], frames[0][:10]], tmp_path / "c.gif")
+
+
+def test_save_gif_failing_midway_keeps_the_old_file(tmp_path, monkeypatch):
+    from PIL import Image
+
+    frames = [render_frame(MAPSET, 0, MAPSET.starts[0], CFG, size=32)] * 2
+    path = save_gif(frames, tmp_path / "a.gif")
+    before = path.read_bytes()
+
+    def broken_save(self, fp, *args, **kwargs):
+        Path(fp).write_bytes(b"GIF89a")  # a partial file, then the failure
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Image.Image, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_gif(frames, path)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif"]
 
 
 def test_human_viewer_headless_agg():

@@ -55,16 +55,19 @@ def _drop_template():
 
 
 def _files(run_dir: Path) -> dict[str, bytes]:
-    """The run's files (Hydra's records and the log left out: Hydra writes those before the job)."""
+    """The run's files, Hydra's records included (the log left out: Hydra opens it before the job)."""
     return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
-            if p.is_file() and ".hydra" not in p.parts and p.name != training.LOG_FILE}
+            if p.is_file() and p.name != training.LOG_FILE}
 
 
 def _job(monkeypatch, run, cfg, output_dir: Path, overrides: list[str]) -> None:
     """Run an entry point's job as Hydra would start it for the command-line `overrides`."""
     from hydra.core.hydra_config import HydraConfig
 
-    hydra_cfg = SimpleNamespace(runtime=SimpleNamespace(output_dir=str(output_dir)),
+    subdir = schema.resume_output_subdir(OmegaConf.select(cfg, "resume", default=None), "2026-01-01_00-00-00")
+    (output_dir / subdir).mkdir(parents=True, exist_ok=True)  # Hydra writes its record first
+    (output_dir / subdir / "overrides.yaml").write_text(OmegaConf.to_yaml(list(overrides)))
+    hydra_cfg = SimpleNamespace(runtime=SimpleNamespace(output_dir=str(output_dir)), output_subdir=subdir,
                                 overrides=SimpleNamespace(task=list(overrides)))
     monkeypatch.setattr(HydraConfig, "get", staticmethod(lambda: hydra_cfg))
     cli.run_job(run, cfg)

@@ -1,4 +1,7 @@
-"""The torch side of `make bench`: one CPO+BC update (`bench.bench_update`), end-to-end training (`bench.bench_train`).
+"""The torch side of `make bench`: update, training and collection speed.
+
+One CPO+BC update (`bench.bench_update`), end-to-end training (`bench.bench_train`) and
+where a batch's collection goes (`bench.bench_collect`).
 
 `bench.run` imports `bench_rl` when torch is installed and merges its dict into
 ``bench/results.json``; its ``rl_rows`` join the printed table.
@@ -25,9 +28,12 @@ def bench_rl(repeats: int, quick: bool = False) -> dict:
     Then the end-to-end training speed at the defaults for 3, 4 and 5 robots
     (`bench.bench_train`, 6 batches each; 3 with ``quick``).
 
+    Then where one batch's collection goes for 4 robots (`bench.bench_collect`).
+
     Returns:
         ``{"update_8192_s": median seconds, "update_8192": the full `bench_update` result,
-        "train_cpo_bc_n{N}": the `bench_train` results, "rl_rows": the printed rows}``.
+        "train_cpo_bc_n{N}": the `bench_train` results, "collect_n4": the `bench_collect`
+        result, "rl_rows": the printed rows}``.
     """
     res = bench_update(team_steps=2048, n_robots=4, envs=16, repeats=1 if quick else repeats,
                        threads=1)
@@ -42,5 +48,12 @@ def bench_rl(repeats: int, quick: bool = False) -> dict:
         rows += [(f"train algo=cpo_bc N={n}, timesteps/s", train["timesteps_per_s"]),
                  ("  projected 2M-timestep run, min", train["projected_2M_min"])]
         rows += [(f"  {k[5:]}, s per batch", v) for k, v in train["phases_s"].items()]
+    from bench.bench_collect import bench_collect
+
+    collect = bench_collect(4, repeats=1 if quick else repeats)
+    out["collect_n4"] = collect
+    rows += [("collection N=4, s per batch", collect["collector_s"])]
+    rows += [(f"  {k[:-2]}, s per batch", collect[k]) for k in ("sim_s", "wrapper_s", "policy_s",
+                                                                  "collector_rest_s")]
     out["rl_rows"] = rows
     return out

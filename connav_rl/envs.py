@@ -149,12 +149,12 @@ class ConnavEnv(EnvBase):
         agents = TensorDict(
             {"observation": torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32)),
              **{k: v.unsqueeze(1).expand(b, n, 1).clone() for k, v in flags.items()}},
-            batch_size=(b, n),
+            batch_size=(b, n), device=self.device,
         )
         return TensorDict(
             {"agents": agents, **flags, "cost": col(cost), "lambda2": col(lam2),
              "success": col(success, torch.bool), "collision": col(collision, torch.bool),
              "episode_reward": col(self._ep_reward), "episode_cost": col(self._ep_cost),
              "episode_length": col(self._ep_len)},
-            batch_size=(b,),
+            batch_size=(b,), device=self.device,
         )

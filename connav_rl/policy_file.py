@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -232,7 +233,15 @@ def read_policy_file(path: str | Path) -> dict:
 
 
 def env_kwargs(record: Mapping) -> dict:
-    """The `EnvConfig` fields of a policy file's ``env`` entry (a field this code lacks is dropped)."""
+    """The `EnvConfig` fields of a policy file's ``env`` entry.
+
+    A field this `EnvConfig` lacks (a file written by a newer connav_env) is dropped with a
+    `UserWarning` that names it, since the policy then runs in this version's task.
+    """
+    unknown = sorted(set(record["env"]) - set(ENV_FIELDS))
+    if unknown:
+        warnings.warn(f"policy file: env fields unknown to this connav_env are ignored: {', '.join(unknown)} "
+                      "(written by a newer connav_env?)", UserWarning, stacklevel=2)
     return {k: v for k, v in record["env"].items() if k in ENV_FIELDS}
 
 

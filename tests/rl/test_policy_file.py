@@ -113,6 +113,14 @@ def test_a_policy_file_ignores_a_config_beside_it(trained, tmp_path):
         np.testing.assert_array_equal(loaded(obs), _actions(actor, obs))
 
 
+def test_an_unknown_env_field_is_dropped_with_a_warning_naming_it(trained, tmp_path):
+    record = _save(tmp_path / "good.pt", trained)
+    torch.save({**record, "env": {**record["env"], "wind_speed": 2.0}}, tmp_path / "newer.pt")
+    with pytest.warns(UserWarning, match=r"env fields unknown to this connav_env are ignored: wind_speed"):
+        loaded = policies.load_policy(str(tmp_path / "newer.pt"))
+    assert loaded.env_kwargs == record["env"]
+
+
 @pytest.mark.parametrize("change, message", [
     ({"format": "onnx"}, r"is not a connav policy file \(format 'onnx', expected 'connav_policy'\)"),
     ({"version": 2}, r"is a connav_policy file of version 2; this connav_rl reads version 1 "

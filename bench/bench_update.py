@@ -67,6 +67,36 @@ def make_batch(cfg, actor, team_steps: int, envs: int, seed: int = 0):
     return td
 
 
+def make_update(n_robots: int = 4, team_steps: int = 2048, envs: int = 16, seed: int = 0, **algo):
+    """Fresh networks of ``seed``, their CPO+BC loss and update, and a `make_batch` batch for them.
+
+    Args:
+        n_robots: robots per team.
+        team_steps: N_batch of the batch.
+        envs: parallel envs of the batch.
+        seed: torch's seed for the networks and the data's.
+        **algo: `connav_rl.schema.AlgoConfig` fields; the training defaults otherwise
+            (``conf/algo/cpo_bc.yaml``).
+
+    Returns:
+        ``(loss, update, batch)``: the `CPOLoss`, its `CPOUpdate` and the batch.
+    """
+    import torch
+
+    from connav_env.config import EnvConfig
+    from connav_rl.models import make_actor, make_critic
+    from connav_rl.objectives import CONNAV_KEYS, CPOLoss, CPOUpdate
+    from connav_rl.schema import AlgoConfig
+
+    torch.manual_seed(seed)
+    cfg = EnvConfig(n_robots=n_robots)
+    actor = make_actor(cfg)
+    config = AlgoConfig(**algo)
+    loss = CPOLoss.from_config(actor, make_critic(cfg, "state_value"), make_critic(cfg, "cost_value"), config)
+    loss.set_keys(**CONNAV_KEYS)
+    return loss, CPOUpdate.from_config(loss, config), make_batch(cfg, actor, team_steps, envs, seed)
+
+
 def count_flops(run, update, state: dict) -> tuple[float, dict[str, float]]:
     """Floating-point operations of one ``run()`` (an update), by torch's FLOP counter.
 
@@ -132,20 +162,9 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
     set_threads(threads)  # before torch work: numba's OpenMP layer resets torch's threads
     import torch
 
-    from connav_env.config import EnvConfig
-    from connav_rl.models import make_actor, make_critic
-    from connav_rl.objectives import CONNAV_KEYS, CPOLoss, CPOUpdate
-    from connav_rl.schema import AlgoConfig
-
-    torch.manual_seed(seed)
-    cfg = EnvConfig(n_robots=n_robots)
-    actor = make_actor(cfg)
-    algo = AlgoConfig(cg_iters=cg_iters, fvp_subsample=fvp_subsample, critic_iters=critic_iters,
-                      fisher=fisher)  # the training defaults otherwise (conf/algo/cpo_bc.yaml)
-    loss = CPOLoss.from_config(actor, make_critic(cfg, "state_value"), make_critic(cfg, "cost_value"), algo)
-    loss.set_keys(**CONNAV_KEYS)
-    update = CPOUpdate.from_config(loss, algo)
-    batch = make_batch(cfg, actor, team_steps, envs, seed)
+    loss, update, batch = make_update(n_robots, team_steps, envs, seed, cg_iters=cg_iters,
+                                      fvp_subsample=fvp_subsample, critic_iters=critic_iters,
+                                      fisher=fisher)
     state = {k: v.clone() for k, v in loss.state_dict().items()}
     runs, phases, backtracks = [], [], []
     load_before = os.getloadavg()

@@ -18,7 +18,8 @@ velocity command ``a = [vx, vy]``:
   (128, 64) and a scalar output, as the paper describes them ("two hidden and one output FC
   layers to map the observation o to value estimates"); they have no convolution.
 
-Every activation is tanh, every layer is orthogonally initialised with zero bias: gain
+Every activation is tanh (`connav_rl.fast_tanh`: the same function, vectorised on CPU),
+every layer is orthogonally initialised with zero bias: gain
 sqrt(2) for the hidden layers (convolutions included), 0.01 for the policy's last layer
 (a near-zero, input-independent mean at the start), 1.0 for the value outputs (Engstrom
 et al. 2019, "Implementation Matters"; OpenAI baselines; CleanRL).
@@ -69,6 +70,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from connav_env.config import EnvConfig, obs_layout
+from connav_rl.fast_tanh import Tanh, tanh
 
 OBS_KEY = ("agents", "observation")
 LOC_KEY = ("agents", "loc")
@@ -176,7 +178,7 @@ def tanh_mlp(in_dim: int, hidden: Sequence[int], out_dim: int, out_gain: float) 
     for h in hidden:
         linear = nn.Linear(width, h)
         orthogonal_init(linear, HIDDEN_GAIN)
-        layers += [linear, nn.Tanh()]
+        layers += [linear, Tanh()]
         width = h
     out = nn.Linear(width, out_dim)
     orthogonal_init(out, out_gain)
@@ -258,7 +260,7 @@ class LidarEncoder(nn.Module):
                 )
             conv = nn.Conv1d(in_channels, c, kernel_size=k, stride=s)
             orthogonal_init(conv, HIDDEN_GAIN)
-            layers += [conv, nn.Tanh()]
+            layers += [conv, Tanh()]
             in_channels, length = c, (length - k) // s + 1
         self.conv = nn.Sequential(*layers)
         self.fc = nn.Linear(in_channels * length, features)
@@ -277,7 +279,7 @@ class LidarEncoder(nn.Module):
         """
         lead = lidar.shape[:-1]
         x = self.conv(lidar.reshape(-1, 1, self.n_beams))
-        x = torch.tanh(self.fc(x.flatten(1)))
+        x = tanh(self.fc(x.flatten(1)))
         return x.reshape(*lead, self.out_features)
 
 

@@ -1,8 +1,9 @@
 """What `connav_rl.fast_tanh` buys: tanh per element, a critic fit and a whole update, with and without it.
 
 Runs each measurement with the networks' `connav_rl.fast_tanh.tanh` (the vectorised
-rational kernel) and again with it routed to `torch.tanh` (ATen's), interleaved (A, B, A,
-B, ...) so that both see the same load of a shared machine. Three figures:
+rational kernel) and again with it routed to `torch.tanh` (ATen's), in pairs run back to
+back whose order alternates (A B, B A, A B, ...), so that both see the same load of a
+shared machine and neither always runs first. Four figures:
 
 * ``elementwise``: nanoseconds per element of ``tanh`` on a float32 tensor of 1376 x 256
   elements (the first convolution's output for a chunk of 256 robot-transitions), and of a
@@ -36,6 +37,19 @@ from connav_rl.fast_tanh import aten_tanh
 DEFAULT_JSON = os.path.join(os.path.dirname(__file__), "results_tanh.json")
 
 
+def _pair(fn, kernel_first: bool) -> tuple[float, float]:
+    """``fn()`` with the kernel and with ATen's tanh, back to back, in the order given."""
+    def aten() -> float:
+        with aten_tanh():
+            return fn()
+
+    if kernel_first:
+        fast = fn()
+        return fast, aten()
+    slow = aten()
+    return fn(), slow
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -52,10 +66,10 @@ def bench_end_to_end(n_robots: int, pairs: int, batches: int = 6) -> dict:
         def rate(t: int = threads) -> float:
             return bench_train(n_robots, batches, overrides=(f"threads={t}",))["timesteps_per_s"]
 
-        for _ in range(pairs):
-            runs["fast"].append(rate())
-            with aten_tanh():
-                runs["aten"].append(rate())
+        for k in range(pairs):
+            fast, aten = _pair(rate, kernel_first=k % 2 == 0)
+            runs["fast"].append(fast)
+            runs["aten"].append(aten)
         out[f"threads_{threads}"] = {"runs": runs, **{k: statistics.median(v) for k, v in runs.items()}}
     return {"n_robots": n_robots, "batches": batches, **out}
 
@@ -110,9 +124,7 @@ def bench_tanh(n_robots: int = 4, repeats: int = 5, threads: int = 1, team_steps
     for name, fn in (("elementwise_ns", elementwise), ("critic_fit_s", critic_fit), ("update_s", one_update)):
         runs[name] = {"fast": [], "aten": []}
         for k in range(repeats + 1):
-            a = fn()
-            with aten_tanh():
-                b = fn()
+            a, b = _pair(fn, kernel_first=k % 2 == 0)
             if k:  # the first pair warms up allocators, numba and autograd
                 runs[name]["fast"].append(a)
                 runs[name]["aten"].append(b)

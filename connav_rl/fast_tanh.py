@@ -5,7 +5,7 @@ project trains on, ATen's float32 ``tanh`` costs 3.3-4.6 ns per element (it is S
 1-ULP tanh), against 0.1-0.3 ns for a multiply: in torch's profiler it took 23 % of a critic
 fit and 15 % of a whole update (2026-12-23; what replacing it gains: `python -m
 bench.bench_tanh`, README "Benchmarks"). `tanh` here computes the same function as a
-rational polynomial in one vectorised numba loop (0.4-0.8 ns per element): Eigen's
+rational polynomial in one vectorised numba loop (0.4-1.0 ns per element): Eigen's
 ``generic_fast_tanh_float``, ``x p(x^2) / q(x^2)`` with p of degree 6 and q of degree 3 on
 ``x`` clamped to ``[-c, c]``, ``c = 7.9053111``, where the float32 tanh rounds to 1 (the
 kernel gives ``1 - 2^-22`` there). Its error against the float64 tanh is at most 2.92e-7

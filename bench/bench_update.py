@@ -21,6 +21,7 @@ Usage::
 
     python -m bench.bench_update --threads 1          # 2048 team steps x 4 robots, 7 runs
     python -m bench.bench_update --threads 2 --fisher autograd --json out.json
+    python -m bench.bench_update --repeats 1 --profile [--aten-tanh] --json ''   # op shares
 
 Prints the median and every run (seconds) and the median time of each phase, and writes
 them as JSON (default ``bench/results_update.json``).
@@ -29,6 +30,7 @@ them as JSON (default ``bench/results_update.json``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import statistics
@@ -97,6 +99,33 @@ def make_update(n_robots: int = 4, team_steps: int = 2048, envs: int = 16, seed:
     return loss, CPOUpdate.from_config(loss, config), make_batch(cfg, actor, team_steps, envs, seed)
 
 
+MATRIX_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::convolution_backward",
+              "aten::mkldnn_convolution")
+"""The profiler's names of the matrix products and convolutions."""
+TANH_OPS = ("aten::tanh", "_Tanh", "aten::tanh_backward")
+"""The profiler's names of the nets' tanh (ATen's, the `connav_rl.fast_tanh` kernel) and its derivative."""
+
+
+def profile_shares(run) -> dict[str, float]:
+    """Self CPU time of one ``run()`` (an update) by torch's profiler: total, matrix products, tanh.
+
+    Returns:
+        ``total_s``, ``matrix_products_s`` / ``_share`` (`MATRIX_OPS`) and ``tanh_s`` /
+        ``_share`` (`TANH_OPS`).
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        run()
+    self_s = {e.key: e.self_cpu_time_total / 1e6 for e in prof.key_averages()}
+    total = sum(self_s.values())
+    out = {"total_s": total}
+    for name, ops in (("matrix_products", MATRIX_OPS), ("tanh", TANH_OPS)):
+        out[f"{name}_s"] = sum(self_s.get(op, 0.0) for op in ops)
+        out[f"{name}_share"] = out[f"{name}_s"] / total
+    return out
+
+
 def count_flops(run, update, state: dict) -> tuple[float, dict[str, float]]:
     """Floating-point operations of one ``run()`` (an update), by torch's FLOP counter.
 
@@ -138,7 +167,7 @@ def matmul_gflops(n: int = 1024, repeats: int = 9) -> float:
 
 def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repeats: int = 7,
                  cg_iters: int = 10, fvp_subsample: int = 5, critic_iters: int = 20,
-                 threads: int = 1, seed: int = 0, fisher: str = "auto") -> dict:
+                 threads: int = 1, seed: int = 0, fisher: str = "auto", profile: bool = False) -> dict:
     """Median wall time of `CPOUpdate.step` (seconds) and of each of its phases.
 
     Args:
@@ -152,6 +181,7 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
         threads: torch intra-op threads (set with `connav_rl.runlog.set_threads`).
         seed: data and network seed.
         fisher: `CPOUpdateConfig.fisher` (``auto``, ``layerwise``, ``analytic``, ``autograd``).
+        profile: also profile one update (`profile_shares`, the result's ``profile``).
 
     Returns:
         A dict with ``median_s``, ``runs_s``, ``phases_s`` (medians), the Fisher product
@@ -178,6 +208,9 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
             runs.append(dt)
             phases.append({key: float(v) for key, v in out.items() if key.startswith("time_")})
             backtracks.append(int(out["backtracks"]))
+    if profile:
+        loss.load_state_dict(state)
+        shares = profile_shares(lambda: update.step(batch.clone()))
     flops, phase_flops = count_flops(lambda: update.step(batch.clone()), update, state)
     peak = matmul_gflops()
     phases_s = {key: statistics.median(p[key] for p in phases) for key in phases[0]}
@@ -198,6 +231,7 @@ def bench_update(team_steps: int = 2048, n_robots: int = 4, envs: int = 16, repe
         "line_search_evaluations": statistics.median(backtracks),
         "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        **({"profile": shares} if profile else {}),
     }
 
 
@@ -214,10 +248,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--fisher", default="auto",
                         choices=["auto", "layerwise", "analytic", "autograd"])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--profile", action="store_true",
+                        help="also profile one update: the self CPU time of matrix products and tanh")
+    parser.add_argument("--aten-tanh", action="store_true",
+                        help="the nets' tanh by torch.tanh (connav_rl.fast_tanh.aten_tanh), for comparison")
     parser.add_argument("--json", default=DEFAULT_JSON, help="write the result to this file")
     args = parser.parse_args(argv)
-    res = bench_update(args.team_steps, args.robots, args.envs, args.repeats, args.cg_iters,
-                       args.fvp_subsample, args.critic_iters, args.threads, fisher=args.fisher)
+    from connav_rl.fast_tanh import aten_tanh
+
+    with aten_tanh() if args.aten_tanh else contextlib.nullcontext():
+        res = bench_update(args.team_steps, args.robots, args.envs, args.repeats, args.cg_iters,
+                           args.fvp_subsample, args.critic_iters, args.threads, fisher=args.fisher,
+                           profile=args.profile)
+    res["aten_tanh"] = args.aten_tanh
     print(f"CPOUpdate.step: {res['team_steps']} team steps x {res['n_robots']} robots = "
           f"{res['robot_transitions']} transitions, CG {res['cg_iters']}, fvp_subsample "
           f"{res['fvp_subsample']} ({res['fisher_used']} Fisher), L-BFGS "
@@ -233,6 +276,10 @@ def main(argv: list[str] | None = None) -> dict:
         f"{k[5:]} {v:.1f} ({res['achieved_gflops_per_phase'][k]:.0f})"
         for k, v in res["gflop_per_phase"].items()))
     print(f"  achieved {res['achieved_gflops']:.0f} GFLOP/s over the whole update")
+    if "profile" in res:
+        prof = res["profile"]
+        print(f"  profile of one update: {prof['total_s']:.2f} s self CPU, matrix products "
+              f"{prof['matrix_products_share']:.0%}, tanh {prof['tanh_share']:.0%}")
     print(f"  load average before/after: {res['loadavg_before'][0]:.2f} / "
           f"{res['loadavg_after'][0]:.2f}")
     if args.json:

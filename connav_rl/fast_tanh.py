@@ -1,20 +1,21 @@
 """tanh for the networks: a vectorised rational approximation on CPU float32, else `torch.tanh`.
 
 Every activation of the paper's networks is tanh (section III-D). On the 2-core CPUs this
-project trains on, ATen's float32 ``tanh`` costs 3.3-4.6 ns per element (it is SLEEF's
-1-ULP tanh), against 0.1-0.3 ns for a multiply: in torch's profiler it took 23 % of a critic
-fit and 15 % of a whole update (2026-12-23; what replacing it gains: `python -m
-bench.bench_tanh`, README "Benchmarks"). `tanh` here computes the same function as a
-rational polynomial in one vectorised numba loop (0.4-1.0 ns per element): Eigen's
-``generic_fast_tanh_float``, ``x p(x^2) / q(x^2)`` with p of degree 6 and q of degree 3 on
-``x`` clamped to ``[-c, c]``, ``c = 7.9053111``, where the float32 tanh rounds to 1 (the
-kernel gives ``1 - 2^-22`` there). Its error against the float64 tanh is at most 2.92e-7
-over every float32 (checked on all of them in [0, 8.5]; the function is odd and constant
-beyond), ATen's is about 3e-8: both far below the float32 rounding of the layers around it.
-It keeps the properties the networks rely on: exactly odd, bounded by 1 in absolute value,
-NaN in NaN out; it is monotone only up to drops of a few ULP (at most 6 on every 16th
-float32 in [0, 9]). All of it is tested in ``tests/rl/test_fast_tanh.py``, with the
-gradients.
+project trains on, ATen's float32 ``tanh`` costs 3.4-4.4 ns per element (it is SLEEF's
+1-ULP tanh), against 0.2 ns for a multiply (`python -m bench.bench_tanh`): with it, tanh and
+its derivative took 20-22 % of an update's CPU time in torch's profiler, 5 % with the kernel
+below (`python -m bench.bench_update --repeats 1 --profile [--aten-tanh] --json ''`,
+2026-12-23). `tanh` here computes the same function as a rational polynomial in one
+vectorised numba loop (0.9-1.0 ns per element through `tanh` in `bench/results_tanh.json`):
+Eigen's ``generic_fast_tanh_float``, ``x p(x^2) / q(x^2)`` with p of degree 6 and q of
+degree 3 on ``x`` clamped to ``[-c, c]``, ``c = 7.9053111``, where the float32 tanh rounds
+to 1 (the kernel gives ``1 - 2^-22`` there). Its error against the float64 tanh is below
+3e-7 (2.92e-7 at most in a one-off check of every float32 in [0, 8.5]; the function is odd
+and constant beyond), ATen's about 3e-8: both far below the float32 rounding of the layers
+around it. It keeps the properties the networks rely on: exactly odd, bounded by 1 in
+absolute value, NaN in NaN out; it is monotone only up to drops of a few ULP (at most 6 on
+every 16th float32 in [0, 9]). ``tests/rl/test_fast_tanh.py`` checks all of it on every
+64th (16th) float32 in [0, 9] and on random bit patterns, with the gradients.
 
 The derivative is ``1 - y^2`` of the computed ``y``, by ATen's own ``tanh_backward`` (itself
 differentiable), so that a double backward

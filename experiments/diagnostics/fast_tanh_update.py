@@ -23,6 +23,7 @@ machines, docs/STATUS.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -54,10 +55,7 @@ def compare(n_robots: int, seed: int) -> dict:
     def one(td, threads: int, aten: bool) -> dict:
         torch.set_num_threads(threads)
         loss.load_state_dict(state)
-        if aten:
-            with aten_tanh():
-                out = update.step(td.clone())
-        else:
+        with aten_tanh() if aten else contextlib.nullcontext():
             out = update.step(td.clone())
         torch.set_num_threads(1)
         return {"step": flat_params(loss.actor_params) - theta0, "critics": critics(),

@@ -393,11 +393,17 @@ class LayerwiseGaussianFisher:
 
     # -------------------------------------------------------------- products
 
-    def _jv(self, v: torch.Tensor) -> torch.Tensor:
-        """``J v`` of the mean for ``v`` ``[K, P]``: ``[K, S, A]``."""
+    def _jv(self, v: torch.Tensor, linear: Sequence[_Linear] | None = None,
+            materialised: Sequence[_Materialised] | None = None) -> torch.Tensor:
+        """``J v`` of the mean for ``v`` ``[K, P]``: ``[K, S, A]``.
+
+        ``linear`` / ``materialised``: only these layers' part of J (default: all).
+        """
+        linear = self.linear if linear is None else linear
+        materialised = self.materialised if materialised is None else materialised
         n_vec, (n_samples, n_act) = v.shape[0], self.w.shape
         out = torch.zeros(n_samples, n_vec, n_act, dtype=v.dtype)
-        for lin in self.linear:
+        for lin in linear:
             n_out, n_in = lin.delta.shape[2], lin.x.shape[1]
             if lin.weight is not None:  # [R, in] @ [in, K out]
                 y = lin.x @ v[:, lin.weight].reshape(n_vec * n_out, n_in).T
@@ -407,19 +413,24 @@ class LayerwiseGaussianFisher:
                 y = v[:, lin.bias].reshape(1, -1).expand(lin.x.shape[0], -1).contiguous()
             s = torch.bmm(y.view(-1, n_vec, n_out), lin.delta.transpose(1, 2))  # [R, K, A]
             out += self.rows_to_samples(s, n_samples)
-        for mat in self.materialised:  # [S A, p] @ [p, K]
+        for mat in materialised:  # [S A, p] @ [p, K]
             out += (mat.jac @ v[:, mat.where].T).view(n_samples, n_act, n_vec).transpose(1, 2)
         return out.permute(1, 0, 2)
 
-    def _jt(self, u: torch.Tensor, factors=None) -> torch.Tensor:
-        """``J^T u`` over the layer parameters for ``u`` ``[K, S, A]``: ``[K, P]``."""
+    def _jt(self, u: torch.Tensor, factors=None, linear: Sequence[_Linear] | None = None,
+            materialised: Sequence[_Materialised] | None = None) -> torch.Tensor:
+        """``J^T u`` over the layer parameters for ``u`` ``[K, S, A]``: ``[K, P]``.
+
+        ``factors``: one chunk's factors (for the structure check); ``linear`` /
+        ``materialised``: only these layers' part (default: all); other entries stay 0.
+        """
         n_vec = u.shape[0]
         out = torch.zeros(n_vec, self.offsets.size, dtype=u.dtype)
-        if factors is None:
-            linear, materialised = self.linear, self.materialised
-        else:  # one chunk's factors (for the structure check)
+        if factors is not None:  # one chunk's factors (for the structure check)
             linear = [f for f in factors if isinstance(f, _Linear)]
             materialised = [m for f in factors if isinstance(f, list) for m in f]
+        linear = self.linear if linear is None else linear
+        materialised = self.materialised if materialised is None else materialised
         u_rows = u.permute(1, 0, 2)  # [S, K, A]
         for lin in linear:
             ur = u_rows
@@ -435,11 +446,8 @@ class LayerwiseGaussianFisher:
             out[:, mat.where] += flat_u @ mat.jac
         return out
 
-    def __call__(self, v: torch.Tensor) -> torch.Tensor:
-        """``F v`` for ``v`` ``[P]`` or ``[K, P]`` (then ``[K, P]``), undamped."""
-        single = v.ndim == 1
-        v = v.detach().reshape(-1, self.offsets.size)
-        out = self._jt(self._jv(v) * self.w)
+    def _add_scale(self, out: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``out += (scale block) v`` on the scale parameters' entries, ``[K, P]``; returns out."""
         if self.scale_block is not None:
             vs = torch.cat([v[:, s] for s in self.scale_slices], dim=1)
             hs = vs @ self.scale_block  # symmetric
@@ -448,7 +456,187 @@ class LayerwiseGaussianFisher:
                 n = s.stop - s.start
                 out[:, s] += hs[:, offset:offset + n]
                 offset += n
+        return out
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        """``F v`` for ``v`` ``[P]`` or ``[K, P]`` (then ``[K, P]``), undamped."""
+        single = v.ndim == 1
+        v = v.detach().reshape(-1, self.offsets.size)
+        out = self._add_scale(self._jt(self._jv(v) * self.w), v)
         return out[0] if single else out
+
+    # -------------------------------------------------------------- solves
+
+    def sample_space_layers(self, n_vec: int, iters: int) -> list[_Linear]:
+        """The linear layers whose part of CG is cheaper in sample space (see `solve`).
+
+        Multiply-adds of a layer with R rows, ``n_in`` inputs and ``n_out`` outputs (A
+        action components, K right-hand sides): in parameter space ``2 R n_in n_out K``
+        per product, so ``iters`` times that; in sample space its Gram matrix,
+        ``R^2 n_in + (R A)^2 n_out``, plus one ``J v`` and one ``J^T u`` of the K vectors.
+        A layer goes to sample space when that is less; all of them stay in parameter
+        space when the sample-space iterations themselves (one ``[K, S A] x [S A, S A]``
+        product each) would eat the saving.
+        """
+        n_samples, n_act = self.w.shape
+        chosen, saving = [], 0.0
+        for lin in self.linear:
+            rows, n_in, n_out = lin.x.shape[0], lin.x.shape[1], lin.delta.shape[2]
+            product = 2.0 * rows * n_in * n_out * n_vec
+            gram = rows * rows * n_in + (rows * n_act) ** 2 * n_out + product
+            if lin.weight is not None and gram < product * iters:
+                chosen.append(lin)
+                saving += product * iters - gram
+        if saving <= float(n_samples * n_act) ** 2 * n_vec * iters:
+            return []
+        return chosen
+
+    def gram(self, layers: Sequence[_Linear]) -> torch.Tensor:
+        """``J_L J_L^T`` of the mean's Jacobian over the parameters of ``layers``: ``[A S, A S]``.
+
+        Rows and columns are action-major ``(a, s)`` (block ``(a, a')`` is ``[S, S]``). Per
+        layer, entry ``((a, s), (a', s'))`` is ``sum_{r in s, r' in s'} (delta_ra .
+        delta_r'a') (x_r . x_r' + [bias])``: the Hadamard product of the deltas' and the
+        inputs' Gram matrices, summed over the rows that belong to one sample. Block
+        ``(a', a)`` is the transpose of ``(a, a')``, so only ``a <= a'`` is multiplied.
+        """
+        n_samples, n_act = self.w.shape
+        out = torch.zeros(n_act, n_samples, n_act, n_samples, dtype=self.w.dtype)
+        for lin in layers:
+            rps = lin.rows_per_sample
+            xx = None
+            if lin.weight is not None:
+                xx = lin.x @ lin.x.T  # [R, R]
+                if lin.bias is not None:
+                    xx += 1.0
+            for a in range(n_act):
+                for a2 in range(a, n_act):
+                    blk = lin.delta[:, a] @ lin.delta[:, a2].T  # [R, R]
+                    if xx is not None:
+                        blk.mul_(xx)
+                    if rps > 1:
+                        blk = blk.view(n_samples, rps, n_samples, rps).sum((1, 3))
+                    out[a, :, a2] += blk
+                    if a2 != a:
+                        out[a2, :, a] += blk.T
+        return out.view(n_act * n_samples, n_act * n_samples)
+
+    def solve(self, rhs: torch.Tensor, iters: int, residual_tol: float = 1e-10,
+              damping: float = 0.0, layers: Sequence[_Linear] | None = None) -> torch.Tensor:
+        """``(F + damping I)^-1 rhs`` by `conjugate_gradient`'s iteration, partly in sample space.
+
+        Every CG vector of a system ``(F + dI) x = b`` with ``F = J^T W J`` (+ the scale
+        block) lies in ``span{b} + range(J^T)``. On the parameters of the linear layers L
+        a vector is kept as ``alpha b_L + J_L^T y`` (``alpha`` per system, ``y`` ``[A S]``);
+        the rest (other layers, convolutions, the scale) stays in parameter space. With
+        the Gram matrix ``G = J_L J_L^T`` (formed once, `gram`) and ``c = J_L b_L``,
+
+            J v = J_rest v_rest + alpha c + G y,   u = W (J v),
+            (F + dI) v = (J_rest^T u + scale v_rest + d v_rest;  alpha d,  u + d y),
+            <v1, v2>_L = alpha1 alpha2 |b_L|^2 + alpha1 c.y2 + alpha2 c.y1 + y1.G y2,
+
+        and each vector carries ``G y``, so an iteration needs one product with G. The
+        iterates (step sizes, stopping rules, rows that stop early) are those of
+        `conjugate_gradient` on the same product in exact arithmetic; in floating point
+        they differ by rounding (``tests/rl/test_trust_region.py`` compares them).
+
+        Args:
+            rhs: ``[P]`` or ``[K, P]`` right-hand sides.
+            iters: CG iterations (products with ``F``).
+            residual_tol: stop a row when its squared residual norm is at most this.
+            damping: d, added to ``F`` as ``F + d I``.
+            layers: the linear layers to take to sample space; default
+                `sample_space_layers` (none: the plain parameter-space CG).
+
+        Returns:
+            The solutions, shaped like ``rhs``.
+        """
+        from connav_rl.objectives.trust_region import conjugate_gradient
+
+        single = rhs.ndim == 1
+        b = rhs.detach().reshape(-1, self.offsets.size)
+        n_vec = b.shape[0]
+        layers = self.sample_space_layers(n_vec, iters) if layers is None else list(layers)
+        if not layers:
+            x = conjugate_gradient(lambda v: self(v) + damping * v, b, iters, residual_tol)
+            return x[0] if single else x
+        in_l = {id(lin) for lin in layers}
+        rest = [lin for lin in self.linear if id(lin) not in in_l]
+        mask = torch.zeros(self.offsets.size, dtype=torch.bool)
+        for lin in layers:
+            for where in (lin.weight, lin.bias):
+                if where is not None:
+                    mask[where] = True
+        n_samples, n_act = self.w.shape
+
+        def flat(t):  # [K, S, A] -> [K, A S] (action-major, like `gram`)
+            return t.transpose(1, 2).reshape(t.shape[0], -1)
+
+        def unflat(t):  # [K, A S] -> [K, S, A]
+            return t.view(t.shape[0], n_act, n_samples).transpose(1, 2)
+
+        b_l = b * mask
+        gram = self.gram(layers)
+        c = flat(self._jv(b_l, layers, []))  # [K, A S]
+        nb = b_l.pow(2).sum(1)  # [K]
+        w = flat(self.w.unsqueeze(0))  # [1, A S]
+
+        def dot(v1, v2, rows):
+            """``<v1, v2>`` per row; a vector is ``(v_rest [n, P], alpha [n], y, G y [n, A S])``."""
+            p1, a1, y1, _ = v1
+            p2, a2, y2, gy2 = v2
+            cr = c[rows]
+            return ((p1 * p2).sum(1) + a1 * a2 * nb[rows] + a1 * (cr * y2).sum(1)
+                    + a2 * (cr * y1).sum(1) + (y1 * gy2).sum(1))
+
+        def product(v, rows):
+            """``(F + dI) v`` in the same representation, with one product with G."""
+            p, a, y, gy = v
+            u = (flat(self._jv(p, rest, self.materialised)) + a[:, None] * c[rows] + gy) * w
+            hp = self._jt(unflat(u), linear=rest, materialised=self.materialised)
+            hp = self._add_scale(hp, p) + damping * p
+            return hp, damping * a, u + damping * y, u @ gram + damping * gy
+
+        zeros_y = torch.zeros(n_vec, n_act * n_samples, dtype=b.dtype)
+        x = [torch.zeros_like(b), torch.zeros(n_vec, dtype=b.dtype), zeros_y, zeros_y.clone()]
+        r = [b - b_l, torch.ones(n_vec, dtype=b.dtype), zeros_y.clone(), zeros_y.clone()]
+        p = [t.clone() for t in r]
+        rdotr = dot(r, r, slice(None))
+        running = torch.ones(n_vec, dtype=torch.bool)
+        for _ in range(iters):
+            running &= rdotr > residual_tol
+            if not running.any():
+                break
+            rows = running.nonzero().flatten()
+            p_run = [t[rows] for t in p]
+            hp = product(p_run, rows)
+            php = dot(p_run, hp, rows)
+            ok = php > 0  # also catches NaN
+            if not ok.all():  # no step along p.H.p <= 0: those rows keep their iterate
+                running[rows[~ok]] = False
+                rows, php = rows[ok], php[ok]
+                p_run, hp = [t[ok] for t in p_run], [t[ok] for t in hp]
+                if rows.numel() == 0:
+                    break
+            alpha = rdotr[rows] / php
+            for xt, pt in zip(x, p_run, strict=True):
+                xt[rows] += _scaled(alpha, pt)
+            r_run = [rt[rows] - _scaled(alpha, ht) for rt, ht in zip(r, hp, strict=True)]
+            new_rdotr = dot(r_run, r_run, rows)
+            beta = new_rdotr / rdotr[rows]
+            for rt, pt, rr, pr in zip(r, p, r_run, p_run, strict=True):
+                rt[rows] = rr
+                pt[rows] = rr + _scaled(beta, pr)
+            rdotr[rows] = new_rdotr
+        x_rest, a, y, _ = x
+        out = x_rest + _scaled(a, b_l) + self._jt(unflat(y), linear=layers, materialised=[])
+        return out[0] if single else out
+
+
+def _scaled(a: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Row i of ``t`` (``[n]`` or ``[n, m]``) times ``a[i]`` (``[n]``), in ``t``'s dtype."""
+    a = a.to(t.dtype)
+    return a * t if t.ndim == 1 else a[:, None] * t
 
 
 __all__ = ["AnalyticGaussianFisher", "LayerwiseGaussianFisher", "UnsupportedPolicy", "normal_of"]

@@ -287,6 +287,9 @@ def cpo_step(
         fvp: ``v -> H v`` at the old parameters. If it has a true attribute ``batched``
             (it maps ``[K, P]`` blocks too), the two CG solves run in lockstep with one
             block product per iteration; the iterates are those of two separate solves.
+            If it has a method ``solve(rhs [K, P], iters, residual_tol, damping)``, the
+            solves are that method's (it must run `conjugate_gradient`'s iteration, as
+            `fisher.LayerwiseGaussianFisher.solve` does in sample space).
         max_kl: trust-region size delta (the bound on the quadratic KL model).
         cg_iters: CG iterations for each of ``H^-1 g`` and ``H^-1 b``.
         damping: added to ``fvp`` as ``fvp(v) + damping v``; leave 0 when ``fvp`` is
@@ -342,7 +345,10 @@ def cpo_step(
     rhs = [g] if b is None else [g, b]
     if halves is not None:  # H^-1 b_1, H^-1 b_2 for the cross-fitted dual, and H^-1 b from them
         rhs = [g, halves[1][0], halves[1][1]]
-    if len(rhs) > 1 and getattr(fvp, "batched", False):
+    solve = getattr(fvp, "solve", None)
+    if solve is not None:  # the product's own CG (the same iterates; `fisher.LayerwiseGaussianFisher`)
+        sols = list(solve(torch.stack(rhs), cg_iters, residual_tol, damping))
+    elif len(rhs) > 1 and getattr(fvp, "batched", False):
         # all solves in lockstep, one block product per CG iteration (same iterates)
         sols = list(conjugate_gradient(hv, torch.stack(rhs), cg_iters, residual_tol))
     else:

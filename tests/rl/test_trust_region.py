@@ -450,6 +450,143 @@ def test_layerwise_fisher_refuses_structures_it_would_get_wrong():
     assert normal_of(tanh_normal) is None
 
 
+# ---------------------------------------------------------------- CG in sample space
+
+
+def _tiny_layerwise(seed=0):
+    """The tiny conv net's float64 actor (generic weights), its layerwise product, P."""
+    from connav_rl.objectives.fisher import LayerwiseGaussianFisher
+
+    torch.manual_seed(seed)
+    actor = _normal_actor(_ConvMean(), 2)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    tds = [_obs_td((3, 2), 11, seed=1), _obs_td((2, 2), 11, seed=2)]  # two uneven chunks
+    params = list(actor.parameters())
+    fvp = LayerwiseGaussianFisher(actor, actor.get_dist, params, tds, [6, 4])
+    return actor, tds, fvp, sum(p.numel() for p in params)
+
+
+def flat_grad_of(y, params):
+    """dy/dparams as one flat vector (zeros for unused parameters)."""
+    grads = torch.autograd.grad(y, params, retain_graph=True, allow_unused=True)
+    return torch.cat([torch.zeros(p.numel(), dtype=p.dtype) if g is None else g.reshape(-1)
+                      for p, g in zip(params, grads)])
+
+
+def test_gram_is_the_jacobian_gram_of_the_linear_layers_by_autograd():
+    """G = J_L J_L^T against J from autograd, one layer at a time and all together; the
+    per-position layer has several rows per sample, the last layer's bias matters."""
+    actor, tds, fvp, _ = _tiny_layerwise()
+    params = list(actor.parameters())
+    rows = []
+    for td in tds:  # J of loc [S, A] w.r.t. every parameter, by autograd (sample-major rows)
+        loc = actor.get_dist(td.clone()).base_dist.loc.reshape(-1, 2)
+        for s in range(loc.shape[0]):
+            for a in range(2):
+                rows.append(flat_grad_of(loc[s, a], params))
+    jac = torch.stack(rows)  # [S A, P]
+    n_samples = jac.shape[0] // 2
+    order = torch.arange(2 * n_samples).view(n_samples, 2).T.reshape(-1)  # action-major
+    for layers in ([fvp.linear[0]], [fvp.linear[2]], fvp.linear):
+        cols = torch.zeros(jac.shape[1], dtype=torch.bool)
+        for lin in layers:
+            for where in (lin.weight, lin.bias):
+                cols[where] = True
+        j_l = jac[order][:, cols]
+        torch.testing.assert_close(fvp.gram(layers), j_l @ j_l.T, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("iters", [1, 3, 60])
+def test_sample_space_solve_runs_the_parameter_space_cg(iters):
+    """Same iterates as `conjugate_gradient` (float64): any subset of layers in sample space,
+    a zero right-hand side that stops at once, and rows that stop on negative curvature."""
+    _, _, fvp, n = _tiny_layerwise()
+    gen = torch.Generator().manual_seed(3)
+    rhs = torch.randn(3, n, generator=gen, dtype=torch.float64)
+    rhs[1] = 0.0
+    for damping in (0.1, -0.05):  # -0.05: H is indefinite, some rows stop on p.H.p <= 0
+        ref = conjugate_gradient(lambda v, d=damping: fvp(v) + d * v, rhs, iters, 1e-20)
+        for layers in (fvp.linear, fvp.linear[:1], fvp.linear[1:]):
+            x = fvp.solve(rhs, iters, 1e-20, damping, layers=layers)
+            torch.testing.assert_close(x, ref, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(fvp.solve(rhs[0], iters, 1e-20, damping, layers=fvp.linear),
+                                   ref[0], rtol=1e-8, atol=1e-10)  # a single vector
+        assert torch.equal(ref[1], torch.zeros(n, dtype=torch.float64))
+    if iters == 60:  # converged: the solution of (F + dI) x = b
+        ref_exact = torch.linalg.solve(_as_matrix(fvp, n) + 0.1 * torch.eye(n, dtype=torch.float64),
+                                       rhs.T).T
+        torch.testing.assert_close(fvp.solve(rhs, iters, 1e-20, 0.1, layers=fvp.linear), ref_exact,
+                                   rtol=1e-7, atol=1e-9)
+
+
+def _papers_layerwise(dtype, samples=120, seed=1):
+    import copy
+
+    from tensordict import TensorDict
+
+    from connav_env.config import EnvConfig
+    from connav_rl.models import make_actor
+    from connav_rl.objectives.fisher import LayerwiseGaussianFisher
+
+    torch.manual_seed(seed)
+    cfg = EnvConfig(n_robots=3)
+    actor = make_actor(cfg)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    actor = copy.deepcopy(actor).to(dtype)
+    gen = torch.Generator().manual_seed(4)
+    obs = torch.rand(samples // 3, 3, cfg.obs_dim, generator=gen).to(dtype)
+    td = TensorDict({"agents": TensorDict({"observation": obs}, [samples // 3, 3])},
+                    [samples // 3])
+    params = list(actor.parameters())
+    return LayerwiseGaussianFisher(actor, actor.get_dist, params, [td], [samples]), params
+
+
+def test_sample_space_cpo_step_on_the_papers_policy_equals_the_plain_one():
+    """`cpo_step` through the product's `solve` against the same product without it: the
+    same case and step (float64, the defaults' three lockstep solves); in float32 the two
+    differ from the float64 step by the same rounding."""
+    results = {}
+    for dtype in (torch.float64, torch.float32):
+        fvp, params = _papers_layerwise(dtype)
+        n = sum(p.numel() for p in params)
+        gen = torch.Generator().manual_seed(5)
+        u = torch.randn(4, fvp.w.shape[0], 2, generator=gen, dtype=torch.float64).to(dtype)
+        g, b1, b2, b = fvp._jt(u)  # gradients of the mean (in range(J^T))
+        g = g + 1e-3 * torch.randn(n, generator=gen, dtype=torch.float64).to(dtype)
+        assert fvp.linear[0] in fvp.sample_space_layers(3, 4)  # 672 x 256 goes to sample space
+
+        def plain(v, fvp=fvp):  # the same product, no `solve` attribute: the parameter-space CG
+            return fvp(v)
+
+        plain.batched = True
+        # 4 iterations: later ones amplify rounding on such random data (a 1e-12 change of
+        # the right-hand side moves the 10th iterate by percents, in either space)
+        kw = dict(cg_iters=4, damping=0.1, halves=((g, g), (b1, b2)))
+        results[dtype] = [cpo_step(g, b, 0.5, f, 0.01, **kw) for f in (fvp, plain)]
+    (x_s, case_s, info_s), (x_p, case_p, info_p) = results[torch.float64]
+    assert case_s is case_p
+    torch.testing.assert_close(x_s, x_p, rtol=1e-7, atol=1e-9)
+    for key in ("q", "r", "s", "s_dual"):
+        assert info_s[key] == pytest.approx(info_p[key], rel=1e-8)
+    for x32, _, info32 in results[torch.float32]:
+        err = float((x32.double() - x_p).norm() / x_p.norm())
+        assert err < 1e-3, err
+        assert info32["q"] == pytest.approx(info_p["q"], rel=1e-3)
+
+
+def test_sample_space_layers_follow_the_cost_model():
+    fvp, _ = _papers_layerwise(torch.float32, samples=1638)
+    assert fvp.sample_space_layers(3, 1) == []  # one product: forming G never pays
+    chosen = fvp.sample_space_layers(3, 10)
+    assert fvp.linear[0] in chosen and fvp.linear[-1] not in chosen  # 672 x 256 in, 64 x 2 out
+    more = fvp.sample_space_layers(3, 30)  # more iterations: at least the same layers
+    assert {id(lin) for lin in chosen} <= {id(lin) for lin in more}
+
+
 # ---------------------------------------------------------------- cpo_step vs brute force
 
 

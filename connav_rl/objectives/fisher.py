@@ -35,9 +35,13 @@ Two implementations of the same exact product:
   solves in lockstep with one product per iteration. The factors are built once per
   update; a one-time check compares its ``J^T u`` with autograd's (weight tying, layers
   whose output is modified in place, samples that mix: anything the factor form would miss
-  makes the check fail, and the caller falls back).
+  makes the check fail, and the caller falls back). Its `LayerwiseGaussianFisher.solve`
+  runs the CG solves themselves with the large linear layers' part in sample space: every
+  CG vector is ``alpha b + J^T y`` there, so with the Gram matrix ``J_L J_L^T`` (formed once
+  from the same factors) an iteration costs one ``[S A, S A]`` product instead of two
+  passes over those layers; `cpo_step` uses it.
 
-Both return ``H v`` undamped: the damping is added once, by `cpo_step`.
+Both return ``H v`` undamped: the damping is added once, by `cpo_step` (or `solve`).
 """
 
 from __future__ import annotations

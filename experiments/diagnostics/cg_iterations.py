@@ -38,29 +38,20 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=3)
     parser.add_argument("--iters", type=int, nargs="+", default=[5, 10, 20, 40, 200])
     args = parser.parse_args()
-    from trained_run import fresh_batches, load_run  # this directory is on sys.path
+    from trained_run import batch_gradients, fresh_batches, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, expert = load_run(run, 65432)
     import torch
 
-    from connav_rl.objectives.cpo_update import flat_params
-    from connav_rl.objectives.trust_region import flat_grad
 
-    params = loss.actor_params
     gen = torch.Generator().manual_seed(0)
     per_batch = []
     for batch in fresh_batches(cfg, env, loss, args.batches):
         if expert is not None:
             batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
         prepared = loss.prepare(batch)
-        g = torch.zeros_like(flat_params(params))
-        b = torch.zeros_like(g)
-        for rows in update.row_chunks(prepared):
-            dist, _ = loss.dist_pair(prepared.td[rows])
-            surr = loss.surrogates(dist, prepared, rows)
-            g += flat_grad(surr["objective"], params, retain_graph=True)
-            b += flat_grad(surr["cost_surrogate"], params)
+        g, b = batch_gradients(loss, update, prepared)
         chunks = update.row_chunks(prepared, stride=update.config.fvp_subsample)
         fvp = update.fisher_product(update.fisher_kind(prepared), prepared, chunks, None)
         noisy = b * (1 + 1e-7 * torch.randn(b.shape, generator=gen))

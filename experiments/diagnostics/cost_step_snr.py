@@ -53,19 +53,15 @@ def main() -> None:
                         help="use every k-th batch only (the k-th, 2k-th, ...), so that they share no episode")
     parser.add_argument("--tag", default="", help="prefix of the run name in the output file")
     args = parser.parse_args()
-    from trained_run import load_run  # this directory is on sys.path
+    from trained_run import batch_gradients, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, expert = load_run(run, 54321, num_envs=args.num_envs)
-    import torch
     from torchrl.collectors import Collector
 
-    from connav_rl.objectives.cpo_update import flat_params
-    from connav_rl.objectives.trust_region import flat_grad
     collector = Collector(env, loss.actor_network, frames_per_batch=cfg.algo.frames_per_batch,
                           total_frames=cfg.algo.frames_per_batch * args.batches * args.stride,
                           auto_register_policy_transforms=False)
-    params = loss.actor_params
     variants = [("gae", 0.95), ("gae", 0.5), ("td0", 0.0), ("gae", 1.0)]
     if args.advantage is not None:
         variants = [(args.advantage, args.gae_lambda if args.gae_lambda is not None else loss.gae_lambda)]
@@ -80,13 +76,7 @@ def main() -> None:
             loss.advantage, loss.gae_lambda = mode, lam
             loss.compute_advantages(batch)
             prepared = loss.prepare(batch)
-            g = torch.zeros_like(flat_params(params))
-            b = torch.zeros_like(g)
-            for rows in update.row_chunks(prepared):
-                dist, _ = loss.dist_pair(prepared.td[rows])
-                surr = loss.surrogates(dist, prepared, rows)
-                g += flat_grad(surr["objective"], params, retain_graph=True)
-                b += flat_grad(surr["cost_surrogate"], params)
+            g, b = batch_gradients(loss, update, prepared)
             grads[(mode, lam)][0].append(g)
             grads[(mode, lam)][1].append(b)
         cs.append(prepared.stats.episode_cost - loss.cost_limit)

@@ -64,3 +64,25 @@ def centred_explained_variance(prediction, target) -> float:
     `connav_rl.objectives.cpo_update.explained_variance` (the training log's ``ev_*``).
     """
     return float(1 - (target - prediction).var() / target.var())
+
+
+def batch_gradients(loss, update, prepared):
+    """``(g, b)`` ``[P]``: the reward-objective and cost-surrogate gradients of a prepared batch.
+
+    Summed over `CPOUpdate.row_chunks` of the whole batch, as the update computes them (without
+    the halves of the cross-fitted dual).
+    """
+    import torch
+
+    from connav_rl.objectives.cpo_update import flat_params
+    from connav_rl.objectives.trust_region import flat_grad
+
+    params = loss.actor_params
+    g = torch.zeros_like(flat_params(params))
+    b = torch.zeros_like(g)
+    for rows in update.row_chunks(prepared):
+        dist, _ = loss.dist_pair(prepared.td[rows])
+        surr = loss.surrogates(dist, prepared, rows)
+        g += flat_grad(surr["objective"], params, retain_graph=True)
+        b += flat_grad(surr["cost_surrogate"], params)
+    return g, b

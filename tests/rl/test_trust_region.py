@@ -557,7 +557,7 @@ def test_sample_space_cpo_step_on_the_papers_policy_equals_the_plain_one():
         u = torch.randn(4, fvp.w.shape[0], 2, generator=gen, dtype=torch.float64).to(dtype)
         g, b1, b2, b = fvp._jt(u)  # gradients of the mean (in range(J^T))
         g = g + 1e-3 * torch.randn(n, generator=gen, dtype=torch.float64).to(dtype)
-        assert fvp.linear[0] in fvp.sample_space_layers(3, 4)  # 672 x 256 goes to sample space
+        assert id(fvp.linear[0]) in map(id, fvp.sample_space_layers(3, 4))  # 672 x 256: sample space
 
         def plain(v, fvp=fvp):  # the same product, no `solve` attribute: the parameter-space CG
             return fvp(v)
@@ -581,10 +581,10 @@ def test_sample_space_cpo_step_on_the_papers_policy_equals_the_plain_one():
 def test_sample_space_layers_follow_the_cost_model():
     fvp, _ = _papers_layerwise(torch.float32, samples=1638)
     assert fvp.sample_space_layers(3, 1) == []  # one product: forming G never pays
-    chosen = fvp.sample_space_layers(3, 10)
-    assert fvp.linear[0] in chosen and fvp.linear[-1] not in chosen  # 672 x 256 in, 64 x 2 out
-    more = fvp.sample_space_layers(3, 30)  # more iterations: at least the same layers
-    assert {id(lin) for lin in chosen} <= {id(lin) for lin in more}
+    chosen = {id(lin) for lin in fvp.sample_space_layers(3, 10)}
+    assert id(fvp.linear[0]) in chosen and id(fvp.linear[-1]) not in chosen  # 672 x 256 in, 64 x 2 out
+    more = {id(lin) for lin in fvp.sample_space_layers(3, 30)}  # more iterations: at least those
+    assert chosen <= more
 
 
 # ---------------------------------------------------------------- cpo_step vs brute force

@@ -57,7 +57,7 @@ from torch import distributions as D
 from torch import nn
 from torch.func import functional_call, jvp
 
-from connav_rl.objectives.trust_region import flat_grad
+from connav_rl.objectives.trust_region import conjugate_gradient, flat_grad
 
 DistFn = Callable[[TensorDictBase], D.Distribution]
 """``td -> pi_theta(. | td)``, run with the policy's current parameters."""
@@ -555,8 +555,6 @@ class LayerwiseGaussianFisher:
         Returns:
             The solutions, shaped like ``rhs``.
         """
-        from connav_rl.objectives.trust_region import conjugate_gradient
-
         single = rhs.ndim == 1
         b = rhs.detach().reshape(-1, self.offsets.size)
         n_vec = b.shape[0]

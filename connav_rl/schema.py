@@ -97,11 +97,15 @@ class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
         frames_per_batch: N_batch, team timesteps per update.
         bc_pretrain: the DAgger warm start of the actor before the first update
             (`connav_rl.bc_pretrain`; ``rounds=0``, the paper's Algorithm 1, turns it off).
+        lambda_e_fade: experimental, off: team timesteps over which the BC weight falls
+            linearly from ``lambda_e`` to 0 (`connav_rl.training.faded_lambda_e`); 0 keeps
+            ``lambda_e`` constant, as the paper does.
     """
 
     name: str = "cpo_bc"
     frames_per_batch: int = 2048
     bc_pretrain: BCPretrainConfig = field(default_factory=BCPretrainConfig)
+    lambda_e_fade: int = 0
 
 
 def validate_algo(algo) -> None:
@@ -202,6 +206,11 @@ def validate_train(cfg) -> None:
         raise ConfigError(f"algo.frames_per_batch must be a positive multiple of num_envs "
                           f"({cfg.num_envs}), got {algo.frames_per_batch}")
     validate_algo(algo)
+    if algo.lambda_e_fade < 0:
+        raise ConfigError(f"algo.lambda_e_fade must be >= 0 (0: a constant lambda_e), got {algo.lambda_e_fade}")
+    if algo.lambda_e_fade > 0 and algo.lambda_e <= 0:
+        raise ConfigError(f"algo.lambda_e_fade={algo.lambda_e_fade} fades the BC term, which algo "
+                          f"{algo.name} (lambda_e = {algo.lambda_e}) does not have; set algo.lambda_e_fade=0")
     _check_keys(algo.bc_pretrain, BCPretrainConfig, "algo.bc_pretrain.")
     pre = BCPretrainConfig(**{f.name: algo.bc_pretrain[f.name] for f in fields(BCPretrainConfig)})
     try:

@@ -68,6 +68,17 @@ def episode_metrics(batch: TensorDict, dt: float) -> dict:
     return out
 
 
+def faded_lambda_e(lambda_e: float, fade_frames: int, frames: int) -> float:
+    """The BC weight of Eq. (10) after ``frames`` team timesteps under ``algo.lambda_e_fade``.
+
+    ``lambda_e * max(0, 1 - frames / fade_frames)``, a linear fade to 0 (experimental; the
+    paper keeps lambda_e constant, which ``fade_frames = 0`` gives).
+    """
+    if fade_frames <= 0:
+        return lambda_e
+    return lambda_e * max(0.0, 1.0 - frames / fade_frames)
+
+
 def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
     """The env, the loss module (holding actor and critics), its Algorithm 1 update and the expert (or None).
 
@@ -334,6 +345,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             if expert is not None:
                 batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
             t_labelled = time.perf_counter()
+            loss.lambda_e = faded_lambda_e(cfg.algo.lambda_e, cfg.algo.lambda_e_fade, frames)
             out = update.step(batch, fit_critics=False)
             # the policy has stepped: the next batch is on-policy already, so it is collected
             # while the critics are fitted (collect_ahead; the same batches either way)
@@ -364,6 +376,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             row.update(phases)
             row.update(episode_metrics(batch, env.cfg.dt))
             row.update({f"train/{name}": values[k] for k, name in LOSS_METRICS.items() if k in values})
+            if cfg.algo.lambda_e_fade:
+                row["train/lambda_e"] = loss.lambda_e  # the BC weight this update used
             if "train/J_c" in row:  # the measured effect of the previous update's step on J_c
                 row["train/J_c_change"] = row["train/J_c"] - prev_j_c
                 prev_j_c = row["train/J_c"]

@@ -660,13 +660,12 @@ class CPOLoss(LossModule):
             if log_prob.requires_grad:
                 raise RuntimeError(f"the stored {tk.sample_log_prob} requires grad")
             log_prob = flat(_reduce_to(log_prob, sample_shape))
-        expert = None
-        if self.config.lambda_e > 0:
-            expert = tensordict.get(tk.expert_action, None)
-            if expert is None:
-                raise KeyError(
-                    f"lambda_e = {self.config.lambda_e} > 0 needs the expert action at "
-                    f"{tk.expert_action!r} (pi_E(o~) of Eq. 9); use lambda_e=0 for plain CPO")
+        expert = tensordict.get(tk.expert_action, None)  # with lambda_e = 0 only J_BC's value is logged
+        if expert is None and self.config.lambda_e > 0:
+            raise KeyError(
+                f"lambda_e = {self.config.lambda_e} > 0 needs the expert action at "
+                f"{tk.expert_action!r} (pi_E(o~) of Eq. 9); use lambda_e=0 for plain CPO")
+        if expert is not None:
             expert = flat(expert.detach())
         stream_len = tensordict.batch_size[-1]
         n_streams = rows // stream_len
@@ -718,8 +717,10 @@ class CPOLoss(LossModule):
         ratio = torch.exp(log_prob - log_prob_old)
         n = batch.n_samples
         out = {"surrogate": (ratio * batch.adv[rows]).sum() / n}  # mean_i rho_i A_i
-        if self.config.lambda_e > 0:
+        if batch.expert is not None:
             out["bc"] = bc_error(batch.expert[rows], deterministic_action(dist)).sum() / n  # Eq. (9)
+            if self.config.lambda_e == 0:
+                out["bc"] = out["bc"].detach()  # measured, not optimised (e.g. a faded BC term)
         else:
             out["bc"] = torch.zeros((), dtype=out["surrogate"].dtype)
         out["objective"] = out["surrogate"] - self.bc_weight() * out["bc"]  # Eq. (10)

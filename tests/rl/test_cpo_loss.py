@@ -133,7 +133,7 @@ def test_settings_have_one_source_the_algo_config_is_the_two_component_configs()
 
     loss_fields = [f.name for f in dataclasses.fields(CPOLossConfig)]
     own = {f.name for f in dataclasses.fields(AlgoConfig)} - set(loss_fields) - UPDATE_FIELDS
-    assert own == {"name", "frames_per_batch", "bc_pretrain"}  # bc_pretrain: before training, not the step
+    assert own == {"name", "frames_per_batch", "bc_pretrain", "lambda_e_fade"}  # the training schedule, not the step
     assert not set(loss_fields) & UPDATE_FIELDS
     # from_config copies every field: a config whose every value differs from the defaults
     algo = AlgoConfig(lambda_e=0.3, constrained=False, cost_limit=0.2, gamma=0.9, gamma_c=0.95,
@@ -425,6 +425,29 @@ def test_lambda_e_zero_needs_no_expert_and_positive_lambda_e_does():
         make_loss(actor, lambda_e=0.1)(td.clone())
     with pytest.raises(ValueError):
         CPOLoss(actor, make_critic("state_value"), None, constrained=True)
+
+
+def test_lambda_e_zero_with_an_expert_measures_bc_and_takes_no_gradient_from_it():
+    """A faded BC term (lambda_e = 0, expert actions still labelled): J_BC is logged, -L is the surrogate's."""
+    actor = make_actor()
+    td = make_batch(actor)
+    loss = make_loss(actor, lambda_e=0.0)
+    out = loss(td.clone())
+    loc, _ = normal_params(actor, td)
+    torch.testing.assert_close(out["bc_mse"], (td["expert_action"] - loc).pow(2).sum(-1).mean())  # Eq. (9)
+    assert float(out["bc_mse"]) > 0 and float(out["loss_bc"]) == 0.0
+
+    def actor_grad(batch):
+        for p in loss.parameters():
+            p.grad = None
+        terms = loss(batch)
+        (terms["loss_objective"] + terms["loss_bc"]).backward()
+        return [p.grad.clone() for p in loss.actor_network.parameters()]
+
+    without = td.clone()
+    del without["expert_action"]
+    for with_expert, alone in zip(actor_grad(td.clone()), actor_grad(without), strict=True):
+        torch.testing.assert_close(with_expert, alone)
 
 
 def test_gradient_isolation():

@@ -664,6 +664,35 @@ def test_bad_constraint_options_are_named(override, message):
         schema.validate_train(_compose(override))
 
 
+@pytest.mark.parametrize(("override", "message"), [
+    ("algo.lambda_e_fade=-1", r"^algo\.lambda_e_fade must be >= 0 \(0: a constant lambda_e\), got -1"),
+    ("algo=cpo algo.lambda_e_fade=1000", r"^algo\.lambda_e_fade=1000 fades the BC term, which algo cpo"),
+])
+def test_bad_fade_options_are_named(override, message):
+    with pytest.raises(schema.ConfigError, match=message):
+        schema.validate_train(_compose(*override.split()))
+
+
+def test_faded_lambda_e_by_hand():
+    assert training.faded_lambda_e(0.1, 0, 10**9) == 0.1  # off: the paper's constant lambda_e
+    assert training.faded_lambda_e(0.1, 1000, 0) == 0.1
+    assert training.faded_lambda_e(0.1, 1000, 250) == pytest.approx(0.075)
+    assert training.faded_lambda_e(0.1, 1000, 1000) == 0.0
+    assert training.faded_lambda_e(0.1, 1000, 5000) == 0.0
+
+
+def test_a_faded_bc_term_is_logged_per_update_and_its_error_still_measured(tmp_path, expert_path):
+    cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
+                   "progress=false", f"total_frames={4 * FPB}", "algo.lambda_e=0.1",
+                   f"algo.lambda_e_fade={2 * FPB}")
+    training.run(cfg, tmp_path / "run")
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["train/lambda_e"] for r in rows] == pytest.approx([0.1, 0.05, 0.0, 0.0])  # frames 0, 64, 128, 192
+    assert all(r["train/bc_mse"] > 0 for r in rows)
+    assert [r["train/loss_bc"] for r in rows] == pytest.approx([0.1 * r["train/bc_mse"] * (1 - i / 2) if i < 2
+                                                               else 0.0 for i, r in enumerate(rows)])
+
+
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5")

@@ -71,8 +71,13 @@ def episode_metrics(batch: TensorDict, dt: float) -> dict:
 def faded_lambda_e(lambda_e: float, fade_frames: int, frames: int) -> float:
     """The BC weight of Eq. (10) after ``frames`` team timesteps under ``algo.lambda_e_fade``.
 
-    ``lambda_e * max(0, 1 - frames / fade_frames)``, a linear fade to 0 (experimental; the
-    paper keeps lambda_e constant, which ``fade_frames = 0`` gives).
+    Args:
+        lambda_e: the configured weight ``algo.lambda_e``.
+        fade_frames: ``algo.lambda_e_fade``; 0 keeps ``lambda_e`` constant, as the paper does.
+        frames: team timesteps trained before this update.
+
+    Returns:
+        ``lambda_e * max(0, 1 - frames / fade_frames)``, a linear fade to 0 (experimental).
     """
     if fade_frames <= 0:
         return lambda_e

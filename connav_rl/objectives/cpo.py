@@ -806,6 +806,8 @@ def expose_config(cls: type, config_cls: type) -> None:
             changed = dataclasses.replace(self.config, **{name: value})
             changed.validate()
             self.config = changed
+            if hasattr(self, "_in_keys"):
+                self._in_keys = None  # a loss's keys depend on its settings (lambda_e, cost_terminal)
 
         return property(get, set_, doc=f"`{config_cls.__name__}.{name}` of ``self.config``.")
 

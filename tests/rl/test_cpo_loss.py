@@ -436,6 +436,11 @@ def test_lambda_e_zero_with_an_expert_measures_bc_and_takes_no_gradient_from_it(
     loc, _ = normal_params(actor, td)
     torch.testing.assert_close(out["bc_mse"], (td["expert_action"] - loc).pow(2).sum(-1).mean())  # Eq. (9)
     assert float(out["bc_mse"]) > 0 and float(out["loss_bc"]) == 0.0
+    assert not out["loss_bc"].requires_grad  # detached: no backward through the BC error
+    assert tuple(loss.in_keys).count("expert_action") == 0
+    loss.lambda_e = 0.1  # a write resets the keys, which then ask for the expert action
+    assert "expert_action" in loss.in_keys
+    loss.lambda_e = 0.0
 
     def actor_grad(batch):
         for p in loss.parameters():

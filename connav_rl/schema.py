@@ -82,7 +82,7 @@ class ExpertConfig:
 class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
     """One of the paper's algorithms (section IV-A): ``cpo``, ``trpo_bc`` or ``cpo_bc``.
 
-    Every field but the two below is a field of `connav_rl.objectives.cpo.CPOLossConfig`
+    Every field but the Attributes below is a field of `connav_rl.objectives.cpo.CPOLossConfig`
     (the loss terms: ``lambda_e``, ``constrained``, ``cost_limit``, the discounts, the
     advantages, ``cost_units``, ``cost_terminal``, ``lagrangian_lr``) or of
     `connav_rl.objectives.cpo_update.CPOUpdateConfig` (the step: ``max_kl``, ``damping``,

@@ -350,7 +350,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             if expert is not None:
                 batch.set(("agents", "expert_action"), expert(batch.get(("agents", "observation"))))
             t_labelled = time.perf_counter()
-            loss.lambda_e = faded_lambda_e(cfg.algo.lambda_e, cfg.algo.lambda_e_fade, frames)
+            if cfg.algo.lambda_e_fade:
+                loss.lambda_e = faded_lambda_e(cfg.algo.lambda_e, cfg.algo.lambda_e_fade, frames)
             out = update.step(batch, fit_critics=False)
             # the policy has stepped: the next batch is on-policy already, so it is collected
             # while the critics are fitted (collect_ahead; the same batches either way)

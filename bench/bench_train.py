@@ -1,7 +1,7 @@
 """End-to-end training speed of ``python -m connav_rl.train`` at its default configuration; not a test.
 
-Runs `connav_rl.training.run` for a few batches (validation and logging off, nothing else
-changed) for each team size and reads the per-batch phase times the trainer writes to
+Runs `connav_rl.training.run` for a few batches (validation, logging and the warm start off,
+nothing else changed) for each team size and reads the per-batch phase times the trainer writes to
 ``metrics.jsonl``: ``time_collect`` (the TorchRL collector's rollout), ``time_expert``
 (the BC labels), and `CPOUpdate.step`'s ``time_advantages``, ``time_gradients`` (g, b and
 the Fisher product's factors), ``time_cpo_step`` (the CG solves and the dual),
@@ -18,7 +18,9 @@ median seconds of each phase per batch, timesteps per second (one batch over the
 wall time between consecutive updates; with ``collect_ahead`` the collection runs during
 the critic fits, so the phases add up to more than that) and the projected wall time of a
 2M-timestep run (validations not included; their cost: docs/DECISIONS.md, "Notes moved
-from the code").
+from the code"). The default warm start (``algo.bc_pretrain``) is left out: it is a fixed
+cost per run, whatever its budget, not a per-timestep one (its seconds are in each run's
+``bc_pretrain.json``: 2.6-5.5 min for 3-5 robots beside another run).
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ def bench_train(n_robots: int, batches: int = 6, algo: str = "cpo_bc",
         base = compose("config", overrides=[f"algo={algo}"])
         fpb = base.algo.frames_per_batch
         cfg = compose("config", overrides=[f"algo={algo}", f"n_robots={n_robots}", "logger=none",
-                                           "validation.every=0", "progress=false",
+                                           "validation.every=0", "progress=false", "algo.bc_pretrain.rounds=0",
                                            f"total_frames={batches * fpb}", *overrides])
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:

@@ -14,15 +14,16 @@ and Bagnell, AISTATS 2011):
   is fitted to all of it by Adam on Eq. (9)'s squared error, `bc_error`.
 
 The log std is untouched, and so are the critics: the CPO+BC training that follows is
-Algorithm 1 from a warm actor. Off by default (``algo.bc_pretrain.rounds=0``); the
-measurement behind it is ``docs/DECISIONS.md``, section 11.
+Algorithm 1 from a warm actor (``docs/DECISIONS.md``, section 11, has the measurement of
+the warm start towards pi_E).
 
-The teacher that drives round 0 and labels every round is pi_E by default
-(``algo.bc_pretrain.teacher=expert``); ``scripted`` and ``lambda2`` take a scripted
-controller of `connav_env.controllers` instead (`connav_rl.expert.ControllerTeacher`), which
-sees the teammates: with ``lambda2`` the student starts from a team that stays connected
-(``docs/DECISIONS.md``, section 13). The BC term of the training that follows still clones
-the run's ``expert``.
+The teacher that drives round 0 and labels every round is either pi_E
+(``algo.bc_pretrain.teacher=expert``) or a scripted controller of `connav_env.controllers`
+(``scripted``, ``lambda2``; `connav_rl.expert.ControllerTeacher`), which sees the
+teammates. The training default is 4 rounds of 5 epochs from ``lambda2``: the student
+starts from a team that stays connected (``docs/DECISIONS.md``, sections 13 and 21), while
+the BC term of the training that follows still clones the run's ``expert``.
+``algo.bc_pretrain.rounds=0`` is the paper's Algorithm 1 from a fresh actor.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ TEACHERS = ("expert", "scripted", "lambda2")
 class BCPretrainConfig:
     """Settings of `pretrain` (the ``algo.bc_pretrain.*`` options).
 
+    Defaults are the training defaults: a warm start from the lambda2 controller, a
+    deviation from the paper (README, "Deviations from the paper").
+
     Attributes:
         rounds: DAgger rounds (0: no warm start, the paper's Algorithm 1).
         frames: team timesteps collected per round.
@@ -56,12 +60,12 @@ class BCPretrainConfig:
             or ``lambda2`` (`connav_env.controllers.lambda2_controller`).
     """
 
-    rounds: int = 0
+    rounds: int = 4
     frames: int = 16_384
-    epochs: int = 4
+    epochs: int = 5
     lr: float = 1e-3
     minibatch: int = 1024
-    teacher: str = "expert"
+    teacher: str = "lambda2"
 
     def validate(self, prefix: str = "") -> None:
         """Range checks.

@@ -4,5 +4,5 @@
 # The advantages and the BC term are both divided by 1 + kappa.
 name: trpo_lag_bc
 constrained: false
-lambda_e: 1.0
+lambda_e: 0.1  # Table II
 lagrangian_lr: 1.0  # per unit of J_c - d per step (J_c is a fraction in [0, 1])

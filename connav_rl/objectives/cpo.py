@@ -94,14 +94,14 @@ class CPOLossConfig:
     """Settings of the loss terms: the objective, the constraint and the advantages.
 
     Defaults are the training defaults: Table II of the paper except where the README's
-    "Deviations from the paper" gives a measured reason (``lambda_e``, ``advantage``,
+    "Deviations from the paper" gives a measured reason (``cost_limit``, ``advantage``,
     ``cost_units``, ``cost_terminal``).
 
     Attributes:
-        lambda_e: BC weight of Eq. (10) (Table II: 0.1; 1.0 here, as the advantages are
-            standardised); 0 gives plain CPO / TRPO and needs no expert actions.
+        lambda_e: BC weight of Eq. (10) (Table II: 0.1); 0 gives plain CPO / TRPO and
+            needs no expert actions.
         constrained: False gives TRPO(+BC): the step ignores the cost.
-        cost_limit: d, in the units of ``cost_units`` (Table II: 0.1).
+        cost_limit: d, in the units of ``cost_units`` (0.02 per team step; Table II: 0.1).
         gamma: reward discount (0.99).
         gamma_c: cost discount (0.999), never shared with ``gamma``.
         advantage: ``"gae"`` or ``"td0"`` (Algorithm 1).
@@ -126,9 +126,9 @@ class CPOLossConfig:
             BC. The multiplier is the buffer ``lagrange_multiplier`` (in the state dict).
     """
 
-    lambda_e: float = 1.0
+    lambda_e: float = 0.1
     constrained: bool = True
-    cost_limit: float = 0.1
+    cost_limit: float = 0.02
     gamma: float = 0.99
     gamma_c: float = 0.999
     advantage: str = "gae"

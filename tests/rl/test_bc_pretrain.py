@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from connav_env.config import EnvConfig
 from connav_rl import schema, training
@@ -19,6 +20,8 @@ from connav_rl.objectives.cpo import bc_error
 
 TINY = ["num_envs=2", "algo.frames_per_batch=64", "algo.critic_iters=2", "algo.cg_iters=3",
         "env.max_cycles=20", "threads=1", "validation.every=0", "logger=none", "progress=false"]
+OFF = "algo.bc_pretrain.rounds=0"
+"""Algorithm 1 from a fresh actor (the warm start is on by default)."""
 
 
 def _compose(*overrides: str):
@@ -83,7 +86,7 @@ def test_a_run_with_the_warm_start_records_its_rounds(tmp_path):
     assert record["config"]["rounds"] == 2 and [r["round"] for r in record["rounds"]] == [0, 1]
     assert (tmp_path / "run" / "train.log").read_text().count("bc_pretrain round=") == 2
     # a run without it in the same directory leaves no stale record
-    cfg = _compose("algo=cpo_bc", f"expert={expert}", *TINY, "total_frames=64")
+    cfg = _compose("algo=cpo_bc", f"expert={expert}", *TINY, "total_frames=64", OFF)
     training.run(cfg, tmp_path / "run")
     assert not (tmp_path / "run" / training.PRETRAIN_FILE).exists()
 
@@ -94,7 +97,8 @@ def test_a_run_with_the_warm_start_records_its_rounds(tmp_path):
     (["algo.bc_pretrain.lr=0"], r"^algo\.bc_pretrain\.lr must be > 0"),
     (["algo.bc_pretrain.rounds=2", "algo.bc_pretrain.frames=100"],
      r"^algo\.bc_pretrain\.frames must be a multiple of num_envs \(16\)"),
-    (["algo=cpo", "algo.bc_pretrain.rounds=2"], r"^algo\.bc_pretrain\.rounds=2 needs the BC expert"),
+    (["algo=cpo", "algo.bc_pretrain.rounds=2", "algo.bc_pretrain.teacher=expert"],
+     r"^algo\.bc_pretrain\.rounds=2 needs the BC expert"),
     (["algo.bc_pretrain.teacher=sac"], r"^algo\.bc_pretrain\.teacher must be one of expert, scripted, lambda2, "
                                         r"got 'sac'"),
 ])
@@ -104,7 +108,9 @@ def test_bad_warm_start_options_are_named(overrides, message):
 
 
 def test_the_warm_start_off_does_not_constrain_num_envs():
-    schema.validate_train(_compose("num_envs=12", "algo.frames_per_batch=2040"))  # 16384 % 12 != 0
+    schema.validate_train(_compose("num_envs=12", "algo.frames_per_batch=2040", OFF))  # 16384 % 12 != 0
+    with pytest.raises(schema.ConfigError, match=r"^algo\.bc_pretrain\.frames must be a multiple of num_envs \(12\)"):
+        schema.validate_train(_compose("num_envs=12", "algo.frames_per_batch=2040"))  # on by default
 
 
 def test_a_scripted_teacher_drives_and_labels_the_warm_start(tmp_path, monkeypatch):
@@ -135,3 +141,20 @@ def test_a_scripted_teacher_drives_and_labels_the_warm_start(tmp_path, monkeypat
     assert record["config"]["teacher"] == "lambda2"
     with pytest.raises(ValueError, match="^controller must be one of go_to_goal, lambda2_controller, got 'lambda2'"):
         ControllerTeacher(env.cfg, "lambda2")  # the keyword is not the function's name
+
+
+@pytest.mark.parametrize("algo", ["cpo", "trpo_bc", "cpo_bc", "trpo_lag_bc"])
+def test_every_algo_starts_from_the_lambda2_warm_start_with_d_002(algo):
+    """The training defaults (README, "Deviations"): one warm start and one d for every approach."""
+    cfg = _compose(f"algo={algo}")
+    schema.validate_train(cfg)
+    assert (cfg.algo.bc_pretrain.rounds, cfg.algo.bc_pretrain.epochs, cfg.algo.bc_pretrain.teacher) == (4, 5, "lambda2")
+    assert cfg.algo.cost_limit == 0.02
+    assert cfg.algo.lambda_e == (0.0 if algo == "cpo" else 0.1)  # Table II's lambda_e
+
+
+def test_the_three_approaches_differ_only_in_their_switch():
+    """Section IV-A: CPO is CPO+BC with lambda_e = 0, TRPO+BC is CPO+BC without the constraint."""
+    full = {a: OmegaConf.to_container(_compose(f"algo={a}").algo) for a in ("cpo", "trpo_bc", "cpo_bc")}
+    differ = {a: {k for k in full["cpo_bc"] if full[a][k] != full["cpo_bc"][k]} for a in ("cpo", "trpo_bc")}
+    assert differ == {"cpo": {"name", "lambda_e"}, "trpo_bc": {"name", "constrained"}}

@@ -397,7 +397,7 @@ def test_absorbing_is_the_end_rule_with_the_charge_added_to_the_cost():
 
 def test_forward_terms_bc_term_and_detached_diagnostics():
     actor = make_actor()
-    loss = make_loss(actor, lambda_e=0.3)
+    loss = make_loss(actor, lambda_e=0.3, cost_limit=0.1)
     td = make_batch(actor)
     out = loss(td)
     assert set(loss.out_keys) <= set(out.keys())

@@ -39,7 +39,9 @@ from connav_rl.training import episode_metrics
 REPO = Path(__file__).resolve().parents[2]
 FPB = 64
 TINY = ["num_envs=2", f"algo.frames_per_batch={FPB}", "algo.critic_iters=2", "algo.cg_iters=3",
-        "env.max_cycles=20", "threads=1", f"validation.every={2 * FPB}", "validation.n_maps=3"]
+        "env.max_cycles=20", "threads=1", f"validation.every={2 * FPB}", "validation.n_maps=3",
+        "algo.bc_pretrain.frames=32"]
+"""A tiny run at the defaults otherwise: the warm start's 4 rounds included, 32 team timesteps each."""
 PER_UPDATE = ("train/episode_reward", "train/episode_cost", "train/success_rate",
               "train/connectivity_rate", "train/kl", "train/cpo_case", "train/loss_bc",
               "timesteps_per_s")

@@ -31,8 +31,8 @@ demo: install ## animated GIF of a scripted team: docs/demo.gif
 sweep: install ## train the jobs of experiments/sweep_jobs.txt into results/runs/ (JOBS=2 at a time; resumable)
 	JOBS=$(or $(JOBS),2) PYTHON=$(BIN)/python experiments/sweep.sh
 
-ship: install ## pack results/runs/{cpo,trpo_bc,cpo_bc}_n{3,4,5}_s0/policy_best.pt (evaluated by make results) into self-describing connav_rl/data/policy_<algo>_n<N>.pt
-	$(BIN)/python experiments/ship_policies.py --algo cpo trpo_bc cpo_bc --seed 0 --n-robots 3 4 5
+ship: install ## pack $(RUNS_DIR)/{cpo,trpo_bc,cpo_bc}_n{3,4,5}_s0/policy_best.pt (evaluated by make results) into self-describing connav_rl/data/policy_<algo>_n<N>.pt
+	$(BIN)/python experiments/ship_policies.py --algo cpo trpo_bc cpo_bc --seed 0 --n-robots 3 4 5 --runs-dir $(RUNS_DIR) --eval-dir $(EVAL_DIR)
 
 # ---- results (docs/RESULTS.md): finished training runs live in $(RUNS_DIR)/<algo>_n<N>_s<seed>/
 # (a run directory of python -m connav_rl.train with its policy.pt; see docs/RESULTS.md for the

@@ -32,11 +32,40 @@ VALIDATION_FILE = "validation.jsonl"
 a resume keeps those its checkpoint covers)."""
 
 
-def _with_added_defaults(saved, default):
-    """``saved`` with the schema options added after it was written set to their defaults."""
+FORMER_DEFAULTS = {"algo.bc_pretrain.rounds": 0, "algo.bc_pretrain.epochs": 4, "algo.bc_pretrain.teacher": "expert"}
+"""Options whose default changed after they were added (the defaults of 2026-12-24,
+``docs/DECISIONS.md``, section 21): a config written before the option existed ran with
+this value, not today's default."""
+
+
+def _added(default, path: str):
+    """The value of an option (or section) at ``path`` that a config written before it ran with."""
+    if isinstance(default, dict):
+        return {k: _added(v, f"{path}.{k}") for k, v in default.items()}
+    return FORMER_DEFAULTS.get(path, default)
+
+
+def _with_added_defaults(saved, default, path: str = ""):
+    """``saved`` with the schema options added after it was written set to what it ran with."""
     if not isinstance(saved, dict) or not isinstance(default, dict):
         return saved
-    return {**{k: v for k, v in default.items() if k not in saved}, **saved}
+    prefix = f"{path}." if path else ""
+    return {**{k: _added(v, prefix + k) for k, v in default.items() if k not in saved},
+            **{k: _with_added_defaults(v, default.get(k), prefix + k) for k, v in saved.items()}}
+
+
+def recorded_config(saved: dict) -> dict:
+    """A run's resolved config as written, with the options added since set to what it ran with.
+
+    Args:
+        saved: the resolved config of a run (its checkpoint's or its ``config.yaml``).
+
+    Returns:
+        The config over every option of today's `schema.TrainConfig` (the options added after
+        it was written at their default then: today's default, or `FORMER_DEFAULTS`).
+    """
+    defaults = OmegaConf.to_container(OmegaConf.structured(schema.TrainConfig), resolve=True)
+    return _with_added_defaults(saved, defaults)
 
 
 _MISSING = "<unset>"
@@ -79,8 +108,8 @@ def resumed_config(cfg: DictConfig, saved: dict, given: list[str] | None) -> Dic
             outside Hydra) counts every option of `cfg` as given.
 
     Returns:
-        `saved` (options added since it was written at their defaults) with the
-        `RESUME_MAY_CHANGE` options that were given taken from `cfg`.
+        `saved` (options added since it was written at what it ran with, `recorded_config`)
+        with the `RESUME_MAY_CHANGE` options that were given taken from `cfg`.
 
     Raises:
         ConfigError: a given option other than `RESUME_MAY_CHANGE` differs from the
@@ -94,7 +123,7 @@ def resumed_config(cfg: DictConfig, saved: dict, given: list[str] | None) -> Dic
     if unknown:
         raise schema.ConfigError(f"resume: the checkpoint's run has option(s) {unknown} that this version "
                                  f"does not know; resume it with the version that trained it")
-    then = {k: _with_added_defaults(saved.get(k, v), v) for k, v in defaults.items()}
+    then = recorded_config(saved)
     keep = ", ".join(m for m in RESUME_MAY_CHANGE if m != "resume")
     if given is None:  # every option counts as given: compare whole sections
         checks = [k for k in defaults if not _may_change(k) and k != "validation"]

@@ -3,12 +3,13 @@
 Usage (from the repository root, after ``make results`` evaluated the runs)::
 
     python experiments/ship_policies.py [--algo cpo trpo_bc cpo_bc] [--seed 0] [--n-robots 3 4 5] \
-        [--policy best|final]
+        [--policy best|final] [--runs-dir results/runs] [--eval-dir results/eval]
 
 For each approach and team size N it reads the run's ``policy_best.pt`` (``--policy best``,
 the default: the actor of its best validation, see `connav_rl.train`) or its last actor
 ``policy.pt`` (``--policy final``) from ``results/runs/<algo>_n{N}_s{seed}/`` (a policy
-file, or a bare state dict with the run's ``config.yaml`` and ``env_config.json``) and
+file, or a bare state dict with the run's ``config.yaml`` and ``env_config.json``; another
+folder of runs with ``--runs-dir``, their evaluations' folder with ``--eval-dir``) and
 writes it as one policy file (`connav_rl.policy_file`): the weights, the env constants and
 model sizes it was trained with, ``run`` (approach, seed, the frames and updates of the
 weights, the run's resolved config) and ``provenance``: the command that trained it, the
@@ -38,11 +39,66 @@ SUMMARY = ("success_rate", "connectivity_rate", "connected_success_rate", "trave
            "timeout_rate")
 
 
-def ship(algo: str, n: int, seed: int, policy: str = "best", data_dir: Path = DATA) -> Path:
-    """Write one run's policy with its provenance as ``<data_dir>/policy_<algo>_n{N}.pt``; returns the path."""
-    run = ROOT / "results" / "runs" / f"{algo}_n{n}_s{seed}"
+RUN_ONLY = {"resume", "progress", "threads", "logger", "checkpoint_every", "collect_ahead", "algo.name",
+            "n_robots", "seed", "total_frames"}
+"""Options that do not change what a run learns, or that the command names anyway."""
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _override(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "null"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_override(v) for v in value) + "]"
+    return str(value)
+
+
+def train_command(config: dict, runs_dir: str) -> str:
+    """The command that trains the run of ``config`` (its resolved config) under today's defaults.
+
+    Every option whose recorded value (`connav_rl.resume.recorded_config`: an option added
+    after the run at the value the run had) differs from today's default for the run's
+    ``algo`` is given on the command line, so a run trained under older defaults keeps them.
+    """
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from connav_rl import schema
+    from connav_rl.resume import recorded_config
+
+    algo, n, seed = config["algo"]["name"], config["n_robots"], config["seed"]
+    schema.register()
+    with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
+        today = _flat(OmegaConf.to_container(compose("config", overrides=[f"algo={algo}"]), resolve=True))
+    ran = _flat(recorded_config(config))  # an option added since: the value the run had
+    differ = [f"{k}={_override(v)}" for k, v in ran.items()
+              if not any(k == r or k.startswith(r + ".") for r in RUN_ONLY) and k in today and today[k] != v]
+    return " ".join([f"python -m connav_rl.train algo={algo} n_robots={n} seed={seed} "
+                     f"total_frames={config['total_frames']}", *differ,
+                     f"logger=csv threads=1 progress=false checkpoint_every=10 "
+                     f"hydra.run.dir={runs_dir}/{algo}_n{n}_s{seed}"])
+
+
+def ship(algo: str, n: int, seed: int, policy: str = "best", data_dir: Path = DATA,
+         runs_dir: str = "results/runs", eval_dir: str = "results/eval") -> Path:
+    """Write one run's policy with its provenance as ``<data_dir>/policy_<algo>_n{N}.pt``; returns the path.
+
+    ``runs_dir`` and ``eval_dir`` are relative to the repository root.
+    """
+    run = ROOT / runs_dir / f"{algo}_n{n}_s{seed}"
     weights = run / ("policy_best.pt" if policy == "best" else "policy.pt")
-    evaluation = ROOT / "results" / "eval" / ("best" if policy == "best" else "") / f"{algo}_n{n}_s{seed}.json"
+    evaluation = ROOT / eval_dir / ("best" if policy == "best" else "") / f"{algo}_n{n}_s{seed}.json"
     files = [weights, run / "policy.pt", run / "config.yaml", run / "env_config.json", evaluation]
     if policy == "best":
         files.append(run / "validation.jsonl")
@@ -56,9 +112,7 @@ def ship(algo: str, n: int, seed: int, policy: str = "best", data_dir: Path = DA
         raise SystemExit(f"error: {run} was trained with algo={config['algo']['name']}, not {algo}")
     trained = load_actor(str(weights), n)  # the env constants the run recorded
     provenance = {
-        "command": (f"python -m connav_rl.train algo={algo} n_robots={n} seed={seed} "
-                    f"total_frames={config['total_frames']} logger=csv threads=1 progress=false "
-                    f"checkpoint_every=10 hydra.run.dir=results/runs/{algo}_n{n}_s{seed}"),
+        "command": train_command(config, runs_dir),
         "policy": weights.name, "run_frames": rows[-1]["frames"], "run_updates": rows[-1]["update"],
         "wall_time_s": rows[-1]["wall_time"],
         "test_evaluation": {k: report[k] for k in SUMMARY}
@@ -84,10 +138,13 @@ def main() -> None:
     parser.add_argument("--n-robots", type=int, nargs="+", default=[3, 4, 5])
     parser.add_argument("--policy", choices=("best", "final"), default="best",
                         help="policy_best.pt (validation-selected, default) or policy.pt (last actor)")
+    parser.add_argument("--runs-dir", default="results/runs", help="the runs' folder, relative to the repository")
+    parser.add_argument("--eval-dir", default="results/eval", help="their evaluations' folder, likewise")
     args = parser.parse_args()
     for algo in args.algo:
         for n in args.n_robots:
-            print(f"shipped {ship(algo, n, args.seed, args.policy).relative_to(ROOT)}")
+            path = ship(algo, n, args.seed, args.policy, runs_dir=args.runs_dir, eval_dir=args.eval_dir)
+            print(f"shipped {path.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":

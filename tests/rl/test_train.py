@@ -33,7 +33,7 @@ from connav_rl import runlog, schema, training
 from connav_rl.expert import ExpertNet, save_expert
 from connav_rl.models import ModelConfig
 from connav_rl.policy_file import read_policy_file
-from connav_rl.resume import _resume_state
+from connav_rl.resume import _resume_state, recorded_config, resumed_config
 from connav_rl.training import episode_metrics
 
 REPO = Path(__file__).resolve().parents[2]
@@ -541,6 +541,30 @@ def test_resume_accepts_a_checkpoint_older_than_a_new_option_at_its_default(tmp_
     with pytest.raises(schema.ConfigError, match=r"^resume: the checkpoint was trained with algo="):
         _resume_state(_compose("algo=cpo", "algo.cost_gae_lambda=0.5", f"resume={tmp_path}"),
                       tmp_path / "m.jsonl")
+
+
+def test_a_config_older_than_the_warm_start_ran_without_one():
+    """Options whose default changed since they were added take the value the old run had."""
+    saved = OmegaConf.to_container(_compose("algo=cpo_bc"), resolve=True)
+    del saved["algo"]["bc_pretrain"], saved["algo"]["lambda_e_fade"]  # written before both options
+    then = recorded_config(saved)
+    assert then["algo"]["bc_pretrain"] == {**saved_defaults("algo.bc_pretrain"), "rounds": 0, "epochs": 4,
+                                           "teacher": "expert"}
+    assert then["algo"]["lambda_e_fade"] == 0  # added at its default of today
+    saved["algo"]["bc_pretrain"] = {"rounds": 4, "frames": 16384, "epochs": 5, "lr": 1e-3, "minibatch": 1024}
+    assert recorded_config(saved)["algo"]["bc_pretrain"]["teacher"] == "expert"  # before the teacher option
+    today = OmegaConf.to_container(_compose("algo=cpo_bc"), resolve=True)
+    assert recorded_config(today) == today  # a config of today is complete
+    resumed = resumed_config(_compose("algo=cpo_bc", "resume=x"), {**saved, "resume": None}, given=["resume"])
+    assert resumed.algo.bc_pretrain.teacher == "expert" and resumed.algo.bc_pretrain.rounds == 4
+
+
+def saved_defaults(section: str) -> dict:
+    """Today's defaults of a config section (``algo.bc_pretrain``)."""
+    node = OmegaConf.to_container(OmegaConf.structured(schema.TrainConfig), resolve=True)
+    for key in section.split("."):
+        node = node[key]
+    return node
 
 
 def test_resume_rejects_another_task_or_a_missing_checkpoint(tmp_path):

@@ -107,7 +107,7 @@ ifneq ($(SCRIPTED_EVALS),)
 endif
 ifneq ($(WARM_TABLE_EVALS),)
 	$(BIN)/python -m connav_rl.plots table $(WARM_TABLE_EVALS) $(REF_EVALS) --into $(RESULTS_MD) --marker results-table-bc-pretrain \
-	    --caption "Experimental, not the paper's method: the DAgger warm start of the actor (algo.bc_pretrain.rounds=4); each run's last policy.pt."
+	    --caption "Experimental, not the paper's method: the DAgger warm start of the actor towards pi_E (algo.bc_pretrain.rounds=4 algo.bc_pretrain.teacher=expert, lambda_e = 1, d = 0.1); each run's last policy.pt."
 endif
 ifneq ($(wildcard $(WARM_DIR)/*_n$(CURVES_N)_s*/validation.jsonl),)
 	$(BIN)/python -m connav_rl.plots validation $(dir $(wildcard $(WARM_DIR)/*_n$(CURVES_N)_s*/validation.jsonl)) --out $(FIG_DIR)/validation_bc_pretrain_n$(CURVES_N).png

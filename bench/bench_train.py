@@ -20,7 +20,7 @@ the critic fits, so the phases add up to more than that) and the projected wall 
 2M-timestep run (validations not included; their cost: docs/DECISIONS.md, "Notes moved
 from the code"). The default warm start (``algo.bc_pretrain``) is left out: it is a fixed
 cost per run, whatever its budget, not a per-timestep one (its seconds are in each run's
-``bc_pretrain.json``: 2.6-5.5 min for 3-5 robots beside another run).
+``bc_pretrain.json``: 2.4-8 min for 3-5 robots beside another run).
 """
 
 from __future__ import annotations

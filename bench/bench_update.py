@@ -5,7 +5,7 @@ of 4 robots is 8192 robot-transitions, laid out as ``[envs, T]`` with the robots
 ``agents`` group (``[envs, T, 4]``), exactly what the connav TorchRL env and a TorchRL
 collector produce. The networks are those of `connav_rl.models` (lidar Conv1D encoder,
 obs dim 90 + 2 + 2 + 6 = 100). The loss has the training defaults (`connav_rl.schema.AlgoConfig`:
-GAE, lambda_e = 1, per-step cost, cross-fitted dual). One update = advantages and Eq. 11
+GAE, lambda_e = 0.1, per-step cost, cross-fitted dual). One update = advantages and Eq. 11
 targets, g and b (and their halves), the KL Fisher-vector product, three CG solves of
 ``cg_iters`` products in lockstep, the CPO step, the backtracking line search and both
 L-BFGS critic fits. The data are synthetic

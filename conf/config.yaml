@@ -1,4 +1,5 @@
-# Training of the shared team policy (paper, Algorithm 1; Table II defaults):
+# Training of the shared team policy (paper, Algorithm 1; Table II defaults but the deviations of the
+# README, "Deviations from the paper": among them the lambda2 warm start and d = 0.02 per step):
 #   python -m connav_rl.train algo=cpo_bc n_robots=4 [seed=0] [total_frames=2000000]
 #   python -m connav_rl.train --multirun algo=cpo,trpo_bc,cpo_bc n_robots=3,4,5 seed=0,1,2
 #   add hydra/launcher=joblib (local processes) or hydra/launcher=slurm (SLURM via submitit,

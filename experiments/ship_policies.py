@@ -82,8 +82,9 @@ def train_command(config: dict, runs_dir: str) -> str:
     with initialize_config_dir(config_dir=schema.CONF_DIR, version_base="1.3"):
         today = _flat(OmegaConf.to_container(compose("config", overrides=[f"algo={algo}"]), resolve=True))
     ran = _flat(recorded_config(config))  # an option added since: the value the run had
-    differ = [f"{k}={_override(v)}" for k, v in ran.items()
-              if not any(k == r or k.startswith(r + ".") for r in RUN_ONLY) and k in today and today[k] != v]
+    learned = {k: v for k, v in ran.items() if not any(k == r or k.startswith(r + ".") for r in RUN_ONLY)}
+    differ = [f"{'' if k in today else '+'}{k}={_override(v)}"  # + adds an option today's config lacks
+              for k, v in learned.items() if k not in today or today[k] != v]
     return " ".join([f"python -m connav_rl.train algo={algo} n_robots={n} seed={seed} "
                      f"total_frames={config['total_frames']}", *differ,
                      f"logger=csv threads=1 progress=false checkpoint_every=10 "
@@ -108,6 +109,10 @@ def ship(algo: str, n: int, seed: int, policy: str = "best", data_dir: Path = DA
     config = yaml.safe_load((run / "config.yaml").read_text())
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line]
     report = json.loads(evaluation.read_text())
+    evaluated = {str(weights.relative_to(ROOT))} | ({str(run.relative_to(ROOT))} if policy == "final" else set())
+    if report.get("checkpoint") not in evaluated:  # the run's own evaluation, not a namesake's
+        raise SystemExit(f"error: {evaluation} evaluated {report.get('checkpoint')}, not {weights.relative_to(ROOT)} "
+                         f"(give the evaluations of these runs with --eval-dir)")
     if config["algo"]["name"] != algo:
         raise SystemExit(f"error: {run} was trained with algo={config['algo']['name']}, not {algo}")
     trained = load_actor(str(weights), n)  # the env constants the run recorded

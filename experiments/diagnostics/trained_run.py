@@ -10,7 +10,8 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
 
     Sets one torch thread first (`connav_rl.runlog.set_threads`) and seeds the process with
     the run's seed plus ``seed_offset``, so that each diagnostic draws its own fresh batches.
-    Options added to `AlgoConfig` after the run was made take their defaults.
+    Options added after the run was made take the value the run had
+    (`connav_rl.resume.recorded_config`).
 
     Args:
         run: the run directory (``config.yaml`` and ``checkpoint.pt``).
@@ -26,12 +27,11 @@ def load_run(run: str | Path, seed_offset: int, num_envs: int | None = None):
     runlog.set_threads(1)
     from omegaconf import OmegaConf
 
-    from connav_rl.schema import AlgoConfig
+    from connav_rl.resume import recorded_config
     from connav_rl.training import build
 
     run = Path(run)
-    cfg = OmegaConf.load(run / "config.yaml")
-    cfg.algo = OmegaConf.merge(OmegaConf.structured(AlgoConfig), cfg.algo)
+    cfg = OmegaConf.create(recorded_config(OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))))
     if num_envs is not None:
         cfg.num_envs = num_envs
     runlog.setup_process(1, cfg.seed + seed_offset)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -38,6 +39,7 @@ def _learned(config: dict, sp) -> dict:
     ["algo=cpo_bc", "n_robots=3", "seed=2", "total_frames=4096"],
     ["algo=trpo_bc", "n_robots=5", "seed=1", "total_frames=8192", "algo.cost_limit=0.1", "algo.lambda_e=1.0",
      "algo.bc_pretrain.rounds=0", "expert=scripted", "algo.gamma_c=0.95", "env.max_cycles=200"],
+    ["algo=cpo", "n_robots=4", "seed=0", "total_frames=2048", "+env.goal_radius=1.2"],  # an option beyond the schema
 ])
 def test_the_recorded_command_composes_the_run_config_again(sp, overrides):
     config = _resolved(*overrides)
@@ -46,7 +48,11 @@ def test_the_recorded_command_composes_the_run_config_again(sp, overrides):
     assert command.startswith(f"python -m connav_rl.train algo={config['algo']['name']} ")
     assert command.endswith(f"hydra.run.dir=results/runs/{run}")
     args = [a for a in command.split()[3:] if not a.startswith("hydra.")]
-    assert _learned(_resolved(*args), sp) == _learned(config, sp)
+    again = _resolved(*args)
+    assert _learned(again, sp) == _learned(config, sp)
+    assert [again[k] for k in ("n_robots", "seed", "total_frames")] == [config[k] for k in ("n_robots", "seed",
+                                                                                          "total_frames")]
+    assert len(args) == len(set(a.split("=")[0] for a in args))  # each option once
 
 
 def test_a_run_older_than_the_warm_start_gets_it_turned_off(sp):
@@ -55,3 +61,19 @@ def test_a_run_older_than_the_warm_start_gets_it_turned_off(sp):
     args = sp.train_command(config, "results/runs").split()[3:]
     assert {"algo.bc_pretrain.rounds=0", "algo.lambda_e=1.0", "algo.cost_limit=0.1"} <= set(args)
     assert _resolved(*[a for a in args if not a.startswith("hydra.")])["algo"]["bc_pretrain"]["rounds"] == 0
+
+
+def test_a_namesakes_evaluation_is_refused(sp, tmp_path, monkeypatch):
+    """Run names repeat across folders: the evaluation must be of this run's own weights."""
+    monkeypatch.setattr(sp, "ROOT", tmp_path)
+    run = tmp_path / "runs_new" / "cpo_bc_n3_s0"
+    run.mkdir(parents=True)
+    for name in ("policy_best.pt", "policy.pt", "env_config.json", "validation.jsonl", "metrics.jsonl"):
+        (run / name).write_text("{}\n")
+    (run / "config.yaml").write_text("algo: {name: cpo_bc}\n")
+    (tmp_path / "eval" / "best").mkdir(parents=True)
+    (tmp_path / "eval" / "best" / "cpo_bc_n3_s0.json").write_text(
+        json.dumps({"checkpoint": "runs_old/cpo_bc_n3_s0/policy_best.pt"}))
+    with pytest.raises(SystemExit, match=r"evaluated runs_old/cpo_bc_n3_s0/policy_best\.pt, not "
+                                         r"runs_new/cpo_bc_n3_s0/policy_best\.pt"):
+        sp.ship("cpo_bc", 3, 0, data_dir=tmp_path, runs_dir="runs_new", eval_dir="eval")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import sys
@@ -11,15 +10,10 @@ from pathlib import Path
 import pytest
 from scipy import stats
 
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "compare_runs.py"
-
 
 @pytest.fixture(scope="module")
-def cr():
-    spec = importlib.util.spec_from_file_location("compare_runs", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def cr(experiment_script):
+    return experiment_script("compare_runs")
 
 
 def test_welch_t_is_scipys_unequal_variance_t_of_b_minus_a(cr):

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -12,15 +10,10 @@ from omegaconf import OmegaConf
 
 from connav_rl import schema
 
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "ship_policies.py"
-
 
 @pytest.fixture(scope="module")
-def sp():
-    spec = importlib.util.spec_from_file_location("ship_policies", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def sp(experiment_script):
+    return experiment_script("ship_policies")
 
 
 def _resolved(*overrides: str) -> dict:

@@ -45,6 +45,7 @@ RUN_ONLY = {"resume", "progress", "threads", "logger", "checkpoint_every", "coll
 
 
 def _flat(tree: dict, prefix: str = "") -> dict:
+    """A nested config as ``{"algo.bc_pretrain.rounds": 4, ...}``."""
     out = {}
     for key, value in tree.items():
         if isinstance(value, dict):
@@ -55,6 +56,7 @@ def _flat(tree: dict, prefix: str = "") -> dict:
 
 
 def _override(value) -> str:
+    """A config value in Hydra's command-line syntax."""
     if isinstance(value, bool):
         return str(value).lower()
     if value is None:

@@ -31,7 +31,7 @@ demo: install ## animated GIF of a scripted team: docs/demo.gif
 sweep: install ## train the jobs of experiments/sweep_jobs.txt into results/runs/ (JOBS=2 at a time; resumable)
 	JOBS=$(or $(JOBS),2) PYTHON=$(BIN)/python experiments/sweep.sh
 
-ship: install ## pack $(RUNS_DIR)/{cpo,trpo_bc,cpo_bc}_n{3,4,5}_s0/policy_best.pt (evaluated by make results) into self-describing connav_rl/data/policy_<algo>_n<N>.pt
+ship: install ## pack $(RUNS_DIR)/{cpo,trpo_bc,cpo_bc}_n{3,4,5}_s0/policy.pt (evaluated by make results) into self-describing connav_rl/data/policy_<algo>_n<N>.pt
 	$(BIN)/python experiments/ship_policies.py --algo cpo trpo_bc cpo_bc --seed 0 --n-robots 3 4 5 --runs-dir $(RUNS_DIR) --eval-dir $(EVAL_DIR)
 
 # ---- results (docs/RESULTS.md): finished training runs live in $(RUNS_DIR)/<algo>_n<N>_s<seed>/

@@ -3,13 +3,15 @@
 Usage (from the repository root, after ``make results`` evaluated the runs)::
 
     python experiments/ship_policies.py [--algo cpo trpo_bc cpo_bc] [--seed 0] [--n-robots 3 4 5] \
-        [--policy best|final] [--runs-dir results/runs] [--eval-dir results/eval]
+        [--policy final|best] [--runs-dir results/runs] [--eval-dir results/eval]
 
-For each approach and team size N it reads the run's ``policy_best.pt`` (``--policy best``,
-the default: the actor of its best validation, see `connav_rl.train`) or its last actor
-``policy.pt`` (``--policy final``) from ``results/runs/<algo>_n{N}_s{seed}/`` (a policy
-file, or a bare state dict with the run's ``config.yaml`` and ``env_config.json``; another
-folder of runs with ``--runs-dir``, their evaluations' folder with ``--eval-dir``) and
+For each approach and team size N it reads the run's last actor ``policy.pt`` (``--policy
+final``, the default: the policy that Table III evaluates) or its ``policy_best.pt``
+(``--policy best``: the actor of its best validation, see `connav_rl.train`; from the
+connected warm start that is often an early actor, close to the warm start) from
+``results/runs/<algo>_n{N}_s{seed}/`` (a policy file, or a bare state dict with the run's
+``config.yaml`` and ``env_config.json``; another folder of runs with ``--runs-dir``, their
+evaluations' folder with ``--eval-dir``) and
 writes it as one policy file (`connav_rl.policy_file`): the weights, the env constants and
 model sizes it was trained with, ``run`` (approach, seed, the frames and updates of the
 weights, the run's resolved config) and ``provenance``: the command that trained it, the
@@ -93,7 +95,7 @@ def train_command(config: dict, runs_dir: str) -> str:
                      f"hydra.run.dir={runs_dir}/{algo}_n{n}_s{seed}"])
 
 
-def ship(algo: str, n: int, seed: int, policy: str = "best", data_dir: Path = DATA,
+def ship(algo: str, n: int, seed: int, policy: str = "final", data_dir: Path = DATA,
          runs_dir: str = "results/runs", eval_dir: str = "results/eval") -> Path:
     """Write one run's policy with its provenance as ``<data_dir>/policy_<algo>_n{N}.pt``; returns the path.
 
@@ -143,8 +145,8 @@ def main() -> None:
                         choices=["cpo", "trpo_bc", "cpo_bc"])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--n-robots", type=int, nargs="+", default=[3, 4, 5])
-    parser.add_argument("--policy", choices=("best", "final"), default="best",
-                        help="policy_best.pt (validation-selected, default) or policy.pt (last actor)")
+    parser.add_argument("--policy", choices=("final", "best"), default="final",
+                        help="policy.pt (the last actor, default) or policy_best.pt (validation-selected)")
     parser.add_argument("--runs-dir", default="results/runs", help="the runs' folder, relative to the repository")
     parser.add_argument("--eval-dir", default="results/eval", help="their evaluations' folder, likewise")
     args = parser.parse_args()

@@ -56,7 +56,11 @@ def test_a_run_older_than_the_warm_start_gets_it_turned_off(sp):
     assert _resolved(*[a for a in args if not a.startswith("hydra.")])["algo"]["bc_pretrain"]["rounds"] == 0
 
 
-def test_a_namesakes_evaluation_is_refused(sp, tmp_path, monkeypatch):
+@pytest.mark.parametrize(("policy", "weights", "evaluation", "namesake"), [
+    ("final", "policy.pt", "cpo_bc_n3_s0.json", "runs_old/cpo_bc_n3_s0"),
+    ("best", "policy_best.pt", "best/cpo_bc_n3_s0.json", "runs_old/cpo_bc_n3_s0/policy_best.pt"),
+])
+def test_a_namesakes_evaluation_is_refused(sp, tmp_path, monkeypatch, policy, weights, evaluation, namesake):
     """Run names repeat across folders: the evaluation must be of this run's own weights."""
     monkeypatch.setattr(sp, "ROOT", tmp_path)
     run = tmp_path / "runs_new" / "cpo_bc_n3_s0"
@@ -65,8 +69,6 @@ def test_a_namesakes_evaluation_is_refused(sp, tmp_path, monkeypatch):
         (run / name).write_text("{}\n")
     (run / "config.yaml").write_text("algo: {name: cpo_bc}\n")
     (tmp_path / "eval" / "best").mkdir(parents=True)
-    (tmp_path / "eval" / "best" / "cpo_bc_n3_s0.json").write_text(
-        json.dumps({"checkpoint": "runs_old/cpo_bc_n3_s0/policy_best.pt"}))
-    with pytest.raises(SystemExit, match=r"evaluated runs_old/cpo_bc_n3_s0/policy_best\.pt, not "
-                                         r"runs_new/cpo_bc_n3_s0/policy_best\.pt"):
-        sp.ship("cpo_bc", 3, 0, data_dir=tmp_path, runs_dir="runs_new", eval_dir="eval")
+    (tmp_path / "eval" / evaluation).write_text(json.dumps({"checkpoint": namesake}))
+    with pytest.raises(SystemExit, match=rf"evaluated {namesake}, not runs_new/cpo_bc_n3_s0/{weights}"):
+        sp.ship("cpo_bc", 3, 0, policy, data_dir=tmp_path, runs_dir="runs_new", eval_dir="eval")

@@ -238,6 +238,20 @@ def seed_band(runs: Sequence[Run], key: str, window: int = 1) -> tuple[np.ndarra
     return grid, values.mean(axis=0), values.std(axis=0)
 
 
+def band_end_note(runs: Sequence[Run]) -> str | None:
+    """A line naming the run that ends a `seed_band` early (None when the runs end together).
+
+    The band covers only the frames every run reaches, so one run still training (or one of
+    a smaller budget) cuts its whole group's curve at its own last row.
+    """
+    ends = {run.path: max((int(r.get("frames", 0)) for r in run.rows), default=0) for run in runs}
+    shortest, longest = min(ends, key=ends.get), max(ends.values())
+    if ends[shortest] >= longest:
+        return None
+    return (f"note: the band of {len(runs)} runs ends at {ends[shortest]} timesteps, where {shortest} ends "
+            f"(the longest reaches {longest}): leave out a run still training")
+
+
 def group_runs(runs: Sequence[Run]) -> dict[tuple[str, int], list[Run]]:
     """Runs by (algo, n_robots), in `ALGO_ORDER` then name order, seeds sorted."""
     groups: dict[tuple[str, int], list[Run]] = {}

@@ -42,6 +42,15 @@ def test_curves_command_writes_both_pngs_from_run_folders(tmp_path):
     assert reporting.cost_thresholds([r for r in runs if r.n_robots == 3]) == [0.1]  # the constrained runs' d
 
 
+def test_curves_command_names_a_run_that_cuts_its_band_short(tmp_path, capsys):
+    _run(tmp_path / "runs", "cpo", 3, 0, [1.0, 2.0, 3.0, 4.0], [0.1] * 4)
+    short = _run(tmp_path / "runs", "cpo", 3, 1, [1.0, 2.0], [0.1] * 2)  # still training
+    plots.main(["curves", str(tmp_path / "runs"), "--out-reward", str(tmp_path / "a.png"),
+                "--out-cost", str(tmp_path / "b.png")])
+    err = capsys.readouterr().err
+    assert f"ends at 1024 timesteps, where {short} ends (the longest reaches 2048)" in err
+
+
 def test_constraint_figure_keeps_per_step_runs_apart_from_per_episode_ones(tmp_path, capsys):
     step = _run(tmp_path / "runs", "cpo_bc", 3, 0, [1.0, 2.0], [0.2, 0.1])
     cfg = OmegaConf.load(step / "config.yaml")

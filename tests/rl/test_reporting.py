@@ -59,6 +59,17 @@ def test_seed_band_is_the_mean_and_population_std_over_runs_on_the_shared_frames
     np.testing.assert_allclose(mean, [(0 + 2) / 2, (1 + 2) / 2, (3 + 2) / 2])
 
 
+def test_a_run_that_ends_the_band_early_is_named(tmp_path):
+    a = reporting.read_run(_run(tmp_path, "cpo_bc", 3, 0, [0.0, 2.0, 4.0, 6.0], [1, 1, 1, 1]))
+    b = reporting.read_run(_run(tmp_path, "cpo_bc", 3, 1, [2.0, 2.0, 2.0], [1, 1, 1]))  # still training
+    c = reporting.read_run(_run(tmp_path, "cpo_bc", 3, 2, [1.0, 1.0, 1.0, 1.0], [1, 1, 1, 1]))
+    assert reporting.band_end_note([a, b, c]) == (
+        f"note: the band of 3 runs ends at 1536 timesteps, where {b.path} ends (the longest reaches 2048): "
+        f"leave out a run still training")
+    assert reporting.band_end_note([a, c]) is None
+    assert reporting.band_end_note([b]) is None
+
+
 def test_rows_without_the_metric_are_skipped(tmp_path):
     run = reporting.read_run(_run(tmp_path, "cpo", 3, 0, [1.0, 2.0], [0.5, 0.5]))
     run.rows[0].pop("train/episode_reward")

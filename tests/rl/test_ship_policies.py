@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -70,5 +71,5 @@ def test_a_namesakes_evaluation_is_refused(sp, tmp_path, monkeypatch, policy, we
     (run / "config.yaml").write_text("algo: {name: cpo_bc}\n")
     (tmp_path / "eval" / "best").mkdir(parents=True)
     (tmp_path / "eval" / evaluation).write_text(json.dumps({"checkpoint": namesake}))
-    with pytest.raises(SystemExit, match=rf"evaluated {namesake}, not runs_new/cpo_bc_n3_s0/{weights}"):
+    with pytest.raises(SystemExit, match=re.escape(f"evaluated {namesake}, not runs_new/cpo_bc_n3_s0/{weights}")):
         sp.ship("cpo_bc", 3, 0, policy, data_dir=tmp_path, runs_dir="runs_new", eval_dir="eval")

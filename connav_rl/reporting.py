@@ -162,6 +162,11 @@ def read_validation(path: str | Path) -> Run:
                run.first_row)
 
 
+def reach(run: Run) -> int:
+    """The most frames a run's rows reach (0 for a run without rows)."""
+    return max((int(r.get("frames", 0)) for r in run.rows), default=0)
+
+
 def drop_continued(runs: Sequence[Run]) -> list[Run]:
     """`runs` with each run that another one continues left out (one seed is one run).
 
@@ -170,9 +175,6 @@ def drop_continued(runs: Sequence[Run]) -> list[Run]:
     (its wall time included), besides algo, team size and seed. Of such runs only the one
     that got furthest (most frames) is kept, and a line on stderr says which was left out.
     """
-    def reach(run: Run) -> int:
-        return max((int(r.get("frames", 0)) for r in run.rows), default=0)
-
     def origin(run: Run) -> tuple:
         first = str(run.path) if run.first_row is None else json.dumps(run.first_row, sort_keys=True)
         return run.algo, run.n_robots, run.seed, first
@@ -244,7 +246,7 @@ def band_end_note(runs: Sequence[Run]) -> str | None:
     The band covers only the frames every run reaches, so one run still training (or one of
     a smaller budget) cuts its whole group's curve at its own last row.
     """
-    ends = {run.path: max((int(r.get("frames", 0)) for r in run.rows), default=0) for run in runs}
+    ends = {run.path: reach(run) for run in runs}
     shortest, longest = min(ends, key=ends.get), max(ends.values())
     if ends[shortest] >= longest:
         return None

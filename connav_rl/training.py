@@ -142,7 +142,7 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
                 "predicted_cost_change": "predicted_cost_change",
                 "lagrange_multiplier": "lagrange_multiplier", "r_dual": "r_dual", "s_dual": "s_dual",
                 "predicted_cost_change_dual": "predicted_cost_change_dual",
-                "action_speed": "action_speed", "expert_speed": "expert_speed",
+                "action_speed": "action_speed", "expert_speed": "expert_speed", "bc_share": "bc_share",
                 "predicted_kl": "predicted_kl", "ev_critic": "ev_critic",
                 "ev_cost_critic": "ev_cost_critic"}
 """`CPOUpdate.step` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the

@@ -116,6 +116,11 @@ class CPOLossConfig:
             bootstraps from the final observation), ``"end"`` (the env's termination, as
             for the reward: a crash ends the cost) or ``"absorbing"`` (experimental: a
             collision costs `collision_charge` and ends the cost, as does a success).
+        bc_connected_horizon: experimental (0 = off: Eq. (9) over every sample, as the
+            paper does): H > 0 clones pi_E only at the team steps after which the team
+            stays connected for H steps of its own episode (`connected_ahead`), so that the
+            BC term does not pull towards the single-robot expert where that expert's way
+            disconnects the team.
         lagrangian_lr: experimental (0 = off; not the paper's method): with
             ``constrained=False``, a Lagrangian penalty instead of the CPO constraint. Each
             update first raises the multiplier by dual ascent on the measured cost,
@@ -139,6 +144,7 @@ class CPOLossConfig:
     cost_units: str = "step"
     cost_terminal: str = "continue"
     lagrangian_lr: float = 0.0
+    bc_connected_horizon: int = 0
 
     def validate(self, prefix: str = "") -> None:
         """Range checks.
@@ -167,6 +173,10 @@ class CPOLossConfig:
         if self.cost_terminal not in COST_TERMINALS:
             raise ValueError(f"{prefix}cost_terminal must be continue, end or absorbing, got "
                              f"{self.cost_terminal!r}")
+        if isinstance(self.bc_connected_horizon, bool) or not isinstance(self.bc_connected_horizon, int) \
+                or self.bc_connected_horizon < 0:
+            raise ValueError(f"{prefix}bc_connected_horizon must be an int >= 0 (0: BC on every sample), "
+                             f"got {self.bc_connected_horizon!r}")
         if not (self.lagrangian_lr >= 0 and math.isfinite(self.lagrangian_lr)):
             raise ValueError(f"{prefix}lagrangian_lr must be >= 0 and finite, got {self.lagrangian_lr!r}")
         if self.lagrangian_lr > 0 and self.constrained:
@@ -287,6 +297,34 @@ class PreparedBatch:
     cost_weights: torch.Tensor | None = None  # [R, *S] gamma_c ** tau
     stats: CostStats | None = None
     split: int = 0  # rows [0, split) and [split, R) are the two halves (whole env streams)
+    bc_mask: torch.Tensor | None = None  # [R, *S] 1 where J_BC counts (bc_connected_horizon)
+
+
+def connected_ahead(cost: torch.Tensor, done: torch.Tensor, horizon: int) -> torch.Tensor:
+    """Team steps after which the team stays connected for ``horizon`` steps of its episode.
+
+    Step t is kept when ``c_t = ... = c_{t+H-1} = 0``, counting only the steps of t's own
+    episode (up to the first ``done`` at or after t) that the batch holds.
+
+    Args:
+        cost: ``[*B, T]`` team cost ``("next", cost)`` per step, time last (> 0: disconnected).
+        done: ``[*B, T]`` bool, the step ends its episode.
+        horizon: H >= 1.
+
+    Returns:
+        ``[*B, T]`` bool.
+    """
+    t_len = cost.shape[-1]
+    keep = cost <= 0
+    alive = ~done  # t's episode goes on after step t + k (k = 0)
+    for k in range(1, min(horizon, t_len)):
+        ahead = torch.ones_like(keep)
+        ahead[..., :t_len - k] = cost[..., k:] <= 0
+        keep = keep & (ahead | ~alive)
+        nxt = torch.zeros_like(alive)
+        nxt[..., :t_len - k] = ~done[..., k:]
+        alive = alive & nxt
+    return keep
 
 
 def collision_charge(collision: torch.Tensor, gamma_c: float) -> torch.Tensor:
@@ -667,12 +705,20 @@ class CPOLoss(LossModule):
                 f"{tk.expert_action!r} (pi_E(o~) of Eq. 9); use lambda_e=0 for plain CPO")
         if expert is not None:
             expert = flat(expert.detach())
+        bc_mask = None
+        if expert is not None and self.config.bc_connected_horizon > 0:
+            lead = tensordict.batch_size
+            nxt = tensordict.get("next")
+            safe = connected_ahead(self.team_cost(tensordict).reshape(*lead, -1).amax(-1),
+                                   nxt.get(tk.done).reshape(*lead, -1).any(-1),
+                                   self.config.bc_connected_horizon)
+            bc_mask = flat(_expand_like(safe.unsqueeze(-1), adv)[..., 0]).to(adv.dtype)
         stream_len = tensordict.batch_size[-1]
         n_streams = rows // stream_len
         split = (n_streams // 2) * stream_len if n_streams > 1 else rows // 2
         batch = PreparedBatch(td=tensordict.reshape(rows), adv=flat(adv[..., 0]), action=flat(action),
                        log_prob_old=log_prob, expert=expert, n_samples=adv[..., 0].numel(),
-                       split=split)
+                       split=split, bc_mask=bc_mask)
         if self._has_cost:
             cadv = tensordict.get(tk.cost_advantage).detach()[..., 0]
             if self.config.center_cost_advantage and cadv.numel() > 1:
@@ -718,7 +764,10 @@ class CPOLoss(LossModule):
         n = batch.n_samples
         out = {"surrogate": (ratio * batch.adv[rows]).sum() / n}  # mean_i rho_i A_i
         if batch.expert is not None:
-            out["bc"] = bc_error(batch.expert[rows], deterministic_action(dist)).sum() / n  # Eq. (9)
+            err = bc_error(batch.expert[rows], deterministic_action(dist))
+            if batch.bc_mask is not None:
+                err = err * batch.bc_mask[rows]  # bc_connected_horizon (experimental)
+            out["bc"] = err.sum() / n  # Eq. (9)
             if self.config.lambda_e == 0:
                 out["bc"] = out["bc"].detach()  # measured, not optimised (e.g. a faded BC term)
         else:
@@ -819,5 +868,5 @@ expose_config(CPOLoss, CPOLossConfig)
 
 
 __all__ = ["ADVANTAGES", "CONNAV_KEYS", "COST_TERMINALS", "COST_UNITS", "CPOCase", "CPOLoss", "CPOLossConfig",
-           "CostStats", "PreparedBatch", "bc_error", "collision_charge", "deterministic_action", "entropy_of",
-           "expose_config", "lagrangian_step", "mean_kl", "penalized_advantage", "sum_kl"]
+           "CostStats", "PreparedBatch", "bc_error", "collision_charge", "connected_ahead", "deterministic_action",
+           "entropy_of", "expose_config", "lagrangian_step", "mean_kl", "penalized_advantage", "sum_kl"]

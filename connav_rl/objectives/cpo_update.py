@@ -379,7 +379,8 @@ class CPOUpdate:
             ``surrogate_improvement``, ``cost_surrogate_change``, ``expected_improvement``,
             ``predicted_kl``, ``predicted_cost_change`` (``b.x`` of the step before the line
             search), ``action_speed`` and ``expert_speed`` (mean norms of the deterministic
-            and the expert actions), ``ev_critic`` / ``ev_cost_critic`` (`explained_variance`
+            and the expert actions), ``bc_share`` (with ``bc_connected_horizon``: the share of
+            samples J_BC counts), ``ev_critic`` / ``ev_cost_critic`` (`explained_variance`
             of the batch's targets by the critics before their fit, i.e. on data they were
             not fitted on), when fitted ``loss_critic_fitted`` /
             ``loss_cost_critic_fitted``, and the wall times in seconds of each phase:
@@ -493,6 +494,8 @@ class CPOUpdate:
         }
         if batch.expert is not None:
             out["expert_speed"] = float(batch.expert.norm(dim=-1).mean())
+        if batch.bc_mask is not None:
+            out["bc_share"] = float(batch.bc_mask.mean())  # samples J_BC counts
         if loss.config.lagrangian_lr > 0:
             out["lagrange_multiplier"] = float(loss.lagrange_multiplier)
         if has_cost:

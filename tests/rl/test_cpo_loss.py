@@ -139,8 +139,8 @@ def test_settings_have_one_source_the_algo_config_is_the_two_component_configs()
     algo = AlgoConfig(lambda_e=0.3, constrained=False, cost_limit=0.2, gamma=0.9, gamma_c=0.95,
                       advantage="td0", gae_lambda=0.5, cost_gae_lambda=0.25, normalize_advantage=False,
                       center_cost_advantage=False, cost_units="episode", cost_terminal="end",
-                      lagrangian_lr=0.5, max_kl=0.02, damping=0.2, cg_iters=4, backtrack_coeff=0.5,
-                      max_backtracks=3, fvp_subsample=2, fisher="autograd", chunk_size=64,
+                      lagrangian_lr=0.5, bc_connected_horizon=7, max_kl=0.02, damping=0.2, cg_iters=4,
+                      backtrack_coeff=0.5, max_backtracks=3, fvp_subsample=2, fisher="autograd", chunk_size=64,
                       debias_dual=False, recovery_fraction=0.5, critic_lr=0.2, critic_iters=3, critic_history=4,
                       critic_line_search=None)
     defaults = AlgoConfig()
@@ -413,6 +413,62 @@ def test_forward_terms_bc_term_and_detached_diagnostics():
     assert abs(float(out["loss_objective"].detach())) < 1e-5
     assert abs(float(out["kl"])) < 1e-6
     assert float(out["constraint_violation"]) == pytest.approx(float(out["episode_cost"]) - 0.1)
+
+
+def connected_ahead_loops(cost, done, horizon):
+    """Slow reference of `connected_ahead`: walk each step's own episode forward in Python."""
+    b, t_len = cost.shape
+    out = torch.zeros(b, t_len, dtype=torch.bool)
+    for i in range(b):
+        for t in range(t_len):
+            keep = True
+            for k in range(horizon):
+                if t + k >= t_len:
+                    break
+                if cost[i, t + k] > 0:
+                    keep = False
+                    break
+                if done[i, t + k]:
+                    break
+            out[i, t] = keep
+    return out
+
+
+def test_connected_ahead_by_hand_and_against_python_loops():
+    from connav_rl.objectives.cpo import connected_ahead
+
+    cost = torch.tensor([[0., 0., 0., 1., 0., 0.]])
+    done = torch.tensor([[False, True, False, False, False, False]])
+    # H = 2: t = 0 sees 0, 0; t = 1 ends its episode; t = 2 sees the disconnection at 3
+    assert connected_ahead(cost, done, 2).tolist() == [[True, True, False, False, True, True]]
+    assert connected_ahead(cost, done, 1).tolist() == [[True, True, True, False, True, True]]
+    g = torch.Generator().manual_seed(3)
+    for horizon in (1, 2, 5, 40):
+        cost = (torch.rand(6, 30, generator=g) < 0.1).float()
+        done = torch.rand(6, 30, generator=g) < 0.15
+        assert torch.equal(connected_ahead(cost, done, horizon), connected_ahead_loops(cost, done, horizon))
+
+
+def test_bc_connected_horizon_counts_j_bc_only_where_the_team_stays_connected():
+    actor = make_actor(group="agents")
+    loss = CPOLoss(actor, make_critic("state_value", group="agents"),
+                   make_critic("cost_value", group="agents", seed=2), lambda_e=0.1, advantage="td0",
+                   bc_connected_horizon=3)
+    loss.set_keys(**{k: v for k, v in CONNAV_KEYS.items() if k != "episode_step"})
+    td = make_batch(actor, n_agents=3)
+    out = loss(td.clone())
+    with torch.no_grad():
+        loc = actor.get_dist(td.clone()).base_dist.loc  # [B, T, N, A]
+    err = (td["agents", "expert_action"] - loc).pow(2).sum(-1)  # Eq. (9) per robot-transition
+    keep = connected_ahead_loops(td["next", "cost"][..., 0], td["next", "done"][..., 0], 3)
+    assert 0 < float(keep.float().mean()) < 1  # the batch has both kinds of step
+    expected = (err * keep[..., None]).sum() / err.numel()
+    torch.testing.assert_close(out["bc_mse"], expected)
+    assert float(out["bc_mse"]) < float(err.mean())
+    res = CPOUpdate(loss).step(td.clone())
+    assert float(res["bc_share"]) == pytest.approx(float(keep.float().mean()))
+    with pytest.raises(ValueError, match="bc_connected_horizon"):
+        make_loss(bc_connected_horizon=-1)
 
 
 def test_lambda_e_zero_needs_no_expert_and_positive_lambda_e_does():

@@ -8,13 +8,12 @@ bands come from `connav_rl.reporting`.
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from connav_rl.reporting import Run, algo_label, band_end_note, curve_groups, seed_band
+from connav_rl.reporting import Run, algo_label, curve_groups, seed_band
 
 ALGO_COLOURS = {"cpo": "tab:blue", "trpo_bc": "tab:orange", "cpo_bc": "tab:green", "trpo_lag_bc": "tab:red"}
 
@@ -44,8 +43,6 @@ def _draw_bands(ax, groups: dict[tuple[str, int, float | None], list[Run]], key:
     several_d = any(d is not None for _, _, d in groups)
     for (algo, n, d), members in groups.items():
         x, mean, std = seed_band(members, key, window)
-        if (note := band_end_note(members)) is not None:
-            print(note, file=sys.stderr)
         label = group_label(algo, n, d, len(members), several_sizes)
         colour = ALGO_COLOURS.get(algo) if not (several_sizes or several_d) else None
         (line,) = ax.plot(x, mean, marker=marker, label=label, color=colour, lw=1.5)

@@ -46,8 +46,10 @@ from connav_rl.reporting import (
     PlotError,
     Run,
     algo_label,
+    band_end_note,
     cost_thresholds,
     cost_units,
+    curve_groups,
     drop_continued,
     find_run_dirs,
     read_evals,
@@ -129,10 +131,18 @@ def _select_runs(args, read=read_run) -> list[Run]:
     return runs
 
 
+def _note_band_ends(runs: list[Run]) -> None:
+    """Name on stderr, once per seed band, the run that cuts the band short (`band_end_note`)."""
+    for members in curve_groups(runs).values():
+        if (note := band_end_note(members)) is not None:
+            print(note, file=sys.stderr)
+
+
 def _cmd_curves(args) -> list[Path]:
     if args.smooth < 1:
         raise PlotError(f"--smooth must be >= 1, got {args.smooth}")
     runs = _select_runs(args)
+    _note_band_ends(runs)
     a = plot_curves(runs, args.reward_key, args.out_reward, "average episode reward", args.smooth)
     units = {r.path: cost_units(r) for r in runs}
     unit = "step" if "step" in units.values() else "episode"
@@ -213,7 +223,9 @@ def _cmd_validation(args) -> Path:
         print(f"skipped {len(missing)} runs without validation.jsonl: {', '.join(map(str, missing))}",
               file=sys.stderr)
         args.runs = [d for d in dirs if d not in missing]
-    out = plot_validation(_select_runs(args, read_validation), args.out)
+    runs = _select_runs(args, read_validation)
+    _note_band_ends(runs)
+    out = plot_validation(runs, args.out)
     print(f"wrote {out}")
     return out
 

@@ -48,7 +48,8 @@ def test_curves_command_names_a_run_that_cuts_its_band_short(tmp_path, capsys):
     plots.main(["curves", str(tmp_path / "runs"), "--out-reward", str(tmp_path / "a.png"),
                 "--out-cost", str(tmp_path / "b.png")])
     err = capsys.readouterr().err
-    assert f"ends at 1024 timesteps, where {short} ends (the longest reaches 2048)" in err
+    note = f"ends at 1024 timesteps, where {short} ends (the longest reaches 2048)"
+    assert err.count(note) == 1  # two figures, one note
 
 
 def test_constraint_figure_keeps_per_step_runs_apart_from_per_episode_ones(tmp_path, capsys):

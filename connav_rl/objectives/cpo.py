@@ -568,6 +568,13 @@ class CPOLoss(LossModule):
         crash = nxt.get(tk.collision).bool() & nxt.get(tk.done).bool()
         return cost + collision_charge(crash.reshape(cost.shape), self.config.gamma_c)
 
+    def team_steps(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The team cost (`team_cost`) and the team's done flag, both ``[*B, T]``."""
+        lead = tensordict.batch_size
+        done = tensordict.get("next").get(self.tensor_keys.done).reshape(*lead, -1).any(-1)
+        cost = self.team_cost(tensordict).reshape(*lead, -1).mean(-1)  # identical across robots
+        return cost, done
+
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write A, A_c (Algorithm 1 line 12) and the Eq. (11) targets into ``tensordict``.
 
@@ -643,12 +650,8 @@ class CPOLoss(LossModule):
             The statistics (see the module docstring for the estimators).
         """
         tk = self.tensor_keys
-        nxt = tensordict.get("next")
-        done = nxt.get(tk.done)
-        cost = self.team_cost(tensordict)
         lead = tensordict.batch_size
-        done = done.reshape(*lead, -1).any(-1)  # team flag [*B, T]
-        cost = cost.reshape(*lead, -1).mean(-1)  # team cost (identical across robots)
+        cost, done = self.team_steps(tensordict)
         if self.config.cost_units == "step":
             return CostStats(float(cost.numel()), torch.ones_like(cost).unsqueeze(-1),
                               float(cost.mean()))
@@ -707,11 +710,7 @@ class CPOLoss(LossModule):
             expert = flat(expert.detach())
         bc_mask = None
         if expert is not None and self.config.bc_connected_horizon > 0:
-            lead = tensordict.batch_size
-            nxt = tensordict.get("next")
-            safe = connected_ahead(self.team_cost(tensordict).reshape(*lead, -1).amax(-1),
-                                   nxt.get(tk.done).reshape(*lead, -1).any(-1),
-                                   self.config.bc_connected_horizon)
+            safe = connected_ahead(*self.team_steps(tensordict), self.config.bc_connected_horizon)
             bc_mask = flat(_expand_like(safe.unsqueeze(-1), adv)[..., 0]).to(adv.dtype)
         stream_len = tensordict.batch_size[-1]
         n_streams = rows // stream_len

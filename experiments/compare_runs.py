@@ -28,7 +28,7 @@ import statistics
 from pathlib import Path
 
 TRAIN_KEYS = ("success_rate", "connectivity_rate", "collision_rate", "J_c", "action_speed", "bc_mse",
-              "episode_reward")
+              "bc_share", "episode_reward")
 PHASE_KEYS = ("time_collect", "time_gradients", "time_cpo_step", "time_line_search", "time_critics")
 EVAL_KEYS = ("success_rate", "connectivity_rate", "connected_success_rate")
 

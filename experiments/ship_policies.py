@@ -3,22 +3,23 @@
 Usage (from the repository root, after ``make results`` evaluated the runs)::
 
     python experiments/ship_policies.py [--algo cpo trpo_bc cpo_bc] [--seed 0] [--n-robots 3 4 5] \
-        [--policy final|best] [--runs-dir results/runs] [--eval-dir results/eval]
+        [--policy final|best] [--runs-dir RUNS] [--eval-dir EVALS]
 
 For each approach and team size N it reads the run's last actor ``policy.pt`` (``--policy
 final``, the default: the policy that Table III evaluates) or its ``policy_best.pt``
 (``--policy best``: the actor of its best validation, see `connav_rl.train`; from the
 connected warm start that is often an early actor, close to the warm start) from
-``results/runs/<algo>_n{N}_s{seed}/`` (a policy file, or a bare state dict with the run's
-``config.yaml`` and ``env_config.json``; another folder of runs with ``--runs-dir``, their
-evaluations' folder with ``--eval-dir``) and
+``<runs-dir>/<algo>_n{N}_s{seed}/`` (default: Table III's sweep,
+``results/runs_lambda2_warm_d002_le01_2m/``; a policy file, or a bare state dict with the
+run's ``config.yaml`` and ``env_config.json``) and
 writes it as one policy file (`connav_rl.policy_file`): the weights, the env constants and
 model sizes it was trained with, ``run`` (approach, seed, the frames and updates of the
 weights, the run's resolved config) and ``provenance``: the command that trained it, the
 file it came from (``policy``), the run's whole length (``run_frames``, ``run_updates``,
 ``wall_time_s``), the validation row it was selected by (``selected_by``, ``best`` only) and
 its evaluation on the test maps (``test_evaluation``, from
-``results/eval/best/<algo>_n{N}_s{seed}.json`` or ``results/eval/<algo>_n{N}_s{seed}.json``).
+``<eval-dir>/best/<algo>_n{N}_s{seed}.json`` or ``<eval-dir>/<algo>_n{N}_s{seed}.json``, default
+``results/eval/lambda2_warm_d002_le01_2m/``).
 Paths in it are relative to the repository (`connav_rl.provenance`).
 ``python -m connav_rl.evaluate checkpoint=shipped:<algo> n_robots=N`` then plays it.
 """
@@ -37,6 +38,10 @@ from connav_rl.provenance import portable_tree
 
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "connav_rl" / "data"
+RUNS_DIR = "results/runs_lambda2_warm_d002_le01_2m"
+"""Table III's runs (the Makefile's ``RUNS_DIR``), relative to the repository."""
+EVAL_DIR = "results/eval/lambda2_warm_d002_le01_2m"
+"""Their evaluations (the Makefile's ``EVAL_DIR``)."""
 SUMMARY = ("success_rate", "connectivity_rate", "connected_success_rate", "travel_time", "collision_rate",
            "timeout_rate")
 
@@ -96,7 +101,7 @@ def train_command(config: dict, runs_dir: str) -> str:
 
 
 def ship(algo: str, n: int, seed: int, policy: str = "final", data_dir: Path = DATA,
-         runs_dir: str = "results/runs", eval_dir: str = "results/eval") -> Path:
+         runs_dir: str = RUNS_DIR, eval_dir: str = EVAL_DIR) -> Path:
     """Write one run's policy with its provenance as ``<data_dir>/policy_<algo>_n{N}.pt``; returns the path.
 
     ``runs_dir`` and ``eval_dir`` are relative to the repository root.
@@ -147,8 +152,8 @@ def main() -> None:
     parser.add_argument("--n-robots", type=int, nargs="+", default=[3, 4, 5])
     parser.add_argument("--policy", choices=("final", "best"), default="final",
                         help="policy.pt (the last actor, default) or policy_best.pt (validation-selected)")
-    parser.add_argument("--runs-dir", default="results/runs", help="the runs' folder, relative to the repository")
-    parser.add_argument("--eval-dir", default="results/eval", help="their evaluations' folder, likewise")
+    parser.add_argument("--runs-dir", default=RUNS_DIR, help="the runs' folder, relative to the repository")
+    parser.add_argument("--eval-dir", default=EVAL_DIR, help="their evaluations' folder, likewise")
     args = parser.parse_args()
     for algo in args.algo:
         for n in args.n_robots:

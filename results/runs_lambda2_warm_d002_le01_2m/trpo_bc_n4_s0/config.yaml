@@ -45,6 +45,7 @@ algo:
     lr: 0.001
     minibatch: 1024
     teacher: lambda2
+  lambda_e_fade: 0
 env:
   split: train
   max_cycles: 300

@@ -62,6 +62,9 @@ from connav_rl.objectives.fisher import (
     normal_of,
 )
 from connav_rl.objectives.trust_region import (
+    CPOCase,
+    LineSearchResult,
+    check_infeasible_step,
     check_recovery_fraction,
     cpo_step,
     fisher_vector_product,
@@ -107,6 +110,9 @@ class CPOUpdateConfig:
             constraint, ask for the share rho of the largest cost decrease and spend the
             rest of the region on the reward (`CPOCase.PARTIAL_RECOVERY`, experimental);
             1 is the paper's recovery step, which follows the cost alone.
+        infeasible_step: ``"recovery"`` (the paper's recovery step where no point of the
+            trust region is feasible) or ``"hold"`` (keep the policy there,
+            `CPOCase.HOLD`; experimental, ``docs/DECISIONS.md`` section 25).
         critic_lr: L-BFGS step size (Table II: 0.1).
         critic_iters: L-BFGS ``max_iter`` per fit (`torch.optim.LBFGS`'s default, 20).
         critic_history: L-BFGS ``history_size``.
@@ -125,6 +131,7 @@ class CPOUpdateConfig:
     chunk_size: int | None = 1024
     debias_dual: bool = True
     recovery_fraction: float = 1.0
+    infeasible_step: str = "recovery"
     critic_lr: float = 0.1
     critic_iters: int = 20
     critic_history: int = 10
@@ -151,6 +158,7 @@ class CPOUpdateConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{prefix}{name} must be >= 1, got {getattr(self, name)!r}")
         check_recovery_fraction(self.recovery_fraction, f"{prefix}recovery_fraction")
+        check_infeasible_step(self.infeasible_step, prefix)
         if self.chunk_size is not None and int(self.chunk_size) < 1:
             raise ValueError(f"{prefix}chunk_size must be >= 1 or null, got {self.chunk_size!r}")
         if not (self.critic_lr > 0 and math.isfinite(self.critic_lr)):
@@ -461,7 +469,8 @@ class CPOUpdate:
         step, case, info = cpo_step(g, b, c, fvp, cfg.max_kl, cg_iters=cfg.cg_iters,
                                     damping=cfg.damping, halves=halves,
                                     half_weight=1.0 if split is None else split / n_rows,
-                                    recovery_fraction=cfg.recovery_fraction)
+                                    recovery_fraction=cfg.recovery_fraction,
+                                    infeasible_step=cfg.infeasible_step)
         del fvp, kl_terms  # free the graphs and factors before the line search
         lap("time_cpo_step")
 
@@ -476,13 +485,16 @@ class CPOUpdate:
                     kl += float(sum_kl(old, new, s["log_prob"].shape, batch.action[rows]))
             return objective, cost if use_cost else math.nan, kl / batch.n_samples
 
-        result = line_search(
-            lambda flat: set_flat_params(params, flat), evaluate, old_params, step,
-            max_kl=cfg.max_kl, surrogate_old=totals["objective"],
-            require_improvement=case.current_policy_feasible,
-            cost_surrogate_old=totals["cost_surrogate"] if use_cost else None,
-            c=c if use_cost else None,
-            backtrack_coeff=cfg.backtrack_coeff, max_backtracks=cfg.max_backtracks)
+        if case == CPOCase.HOLD:  # no step to search along: the policy is kept as it is
+            result = LineSearchResult(False, 0.0, 0, 0.0, totals["objective"], totals["cost_surrogate"])
+        else:
+            result = line_search(
+                lambda flat: set_flat_params(params, flat), evaluate, old_params, step,
+                max_kl=cfg.max_kl, surrogate_old=totals["objective"],
+                require_improvement=case.current_policy_feasible,
+                cost_surrogate_old=totals["cost_surrogate"] if use_cost else None,
+                c=c if use_cost else None,
+                backtrack_coeff=cfg.backtrack_coeff, max_backtracks=cfg.max_backtracks)
         lap("time_line_search")
 
         out: dict[str, Any] = {

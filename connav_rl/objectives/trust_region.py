@@ -22,7 +22,10 @@ formula is exactly the bug the tests guard against.
 
 When no point of the trust region satisfies the constraint, ``recovery_fraction`` rho < 1
 (experimental, not in the paper) replaces the recovery step by the LQCLP solution with
-``c`` lowered to ``rho sqrt(2 delta s)`` (`partial_recovery_target`).
+``c`` lowered to ``rho sqrt(2 delta s)`` (`partial_recovery_target`), and
+``infeasible_step="hold"`` (experimental, not in the paper) keeps the policy instead
+(`CPOCase.HOLD`): when one batch's cost gradient is noise, the recovery step along it is a
+random step of the full trust-region size.
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, "Constrained Policy Optimization",
 ICML 2017 (section 6.1 and appendix 10.2, Theorem 2; feasibility recovery, section 6.2);
@@ -76,6 +79,9 @@ class CPOCase(IntEnum):
     fraction ``rho < 1`` (`cpo_dual`): the step asks for ``b.x = -rho sqrt(2 delta s)``, the
     share ``rho`` of the largest cost decrease, and spends the rest of the trust region on
     the reward direction."""
+    HOLD = 6
+    """Not in the reference: the situation of ``INFEASIBLE_RECOVERY`` with
+    ``infeasible_step="hold"`` (`cpo_step`): the step is ``x = 0``, the policy is kept."""
 
     @property
     def current_policy_feasible(self) -> bool:
@@ -270,6 +276,7 @@ def cpo_step(
     halves: tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     half_weight: float = 0.5,
     recovery_fraction: float = 1.0,
+    infeasible_step: str = "recovery",
 ) -> tuple[torch.Tensor, CPOCase, dict[str, float]]:
     """The CPO (or TRPO) parameter step from the dual of the linear-quadratic problem.
 
@@ -309,6 +316,10 @@ def cpo_step(
             ``rho < 1``, the step is `cpo_dual`'s partial recovery
             (`CPOCase.PARTIAL_RECOVERY`) instead of the pure recovery step. 1: the paper's
             recovery step.
+        infeasible_step: ``"recovery"`` (the paper) or ``"hold"``: where the step would be
+            the recovery step (`CPOCase.INFEASIBLE_RECOVERY`), return ``x = 0`` instead
+            (`CPOCase.HOLD`, experimental). With ``recovery_fraction < 1`` the partial
+            recovery takes that step's place first, so only its fallbacks are held.
 
     Returns:
         ``(x, case, info)``: the step ``[P]`` (to *add* to the old parameters), the
@@ -327,8 +338,10 @@ def cpo_step(
     cross-fitted partial step that would not lower the sample cost model ``b.x``.
 
     Raises:
-        ValueError: ``max_kl`` is not a positive finite number, or shapes disagree.
+        ValueError: ``max_kl`` is not a positive finite number, shapes disagree, or
+            ``infeasible_step`` is not one of `INFEASIBLE_STEPS`.
     """
+    check_infeasible_step(infeasible_step)
     if not (isinstance(max_kl, (int, float)) and math.isfinite(max_kl) and max_kl > 0):
         raise ValueError(f"max_kl must be a positive finite number, got {max_kl!r}")
     if g.ndim != 1 or (b is not None and b.shape != g.shape):
@@ -396,6 +409,8 @@ def cpo_step(
         # or with rho < 1 solve the problem of the sample scalars (partial recovery if infeasible)
         if recovery_fraction < 1.0:
             return result(*sample_dual())
+        if infeasible_step == "hold":
+            return result(0.0, 0.0, CPOCase.HOLD, 0.0, 0.0, True)
         nu = math.sqrt(2.0 * delta / s)
         return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
     a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
@@ -403,6 +418,8 @@ def cpo_step(
         # the cross-fitted partial step would not lower the sample cost model, which the line
         # search requires of an infeasible policy: take the sample scalars' partial step
         a, e, case, lam, nu, degenerate = sample_dual()
+    if case == CPOCase.INFEASIBLE_RECOVERY and infeasible_step == "hold":
+        return result(0.0, 0.0, CPOCase.HOLD, 0.0, 0.0, degenerate)
     if case == CPOCase.INFEASIBLE_RECOVERY and e:
         e = -math.sqrt(2.0 * delta / s)  # the recovery step fills the trust region exactly
     return result(a, e, case, lam, nu, degenerate)
@@ -440,6 +457,25 @@ def _trpo_coefficients(q: float, delta: float, case: CPOCase, degenerate: bool =
         return 0.0, 0.0, case, 0.0, 0.0, True
     lam = math.sqrt(q / (2.0 * delta))  # TRPO: x = sqrt(2 delta / q) H^-1 g = H^-1 g / lam
     return 1.0 / lam, 0.0, case, lam, 0.0, degenerate
+
+
+INFEASIBLE_STEPS = ("recovery", "hold")
+"""What `cpo_step` does where no point of the trust region is feasible (``infeasible_step``)."""
+
+
+def check_infeasible_step(infeasible_step: str, prefix: str = "") -> None:
+    """Check ``infeasible_step`` (one of `INFEASIBLE_STEPS`).
+
+    Args:
+        infeasible_step: the option's value.
+        prefix: put before the option's name in the message (e.g. ``"algo."``).
+
+    Raises:
+        ValueError: naming ``infeasible_step``.
+    """
+    if infeasible_step not in INFEASIBLE_STEPS:
+        raise ValueError(f"{prefix}infeasible_step must be one of {', '.join(INFEASIBLE_STEPS)}, "
+                         f"got {infeasible_step!r}")
 
 
 def check_recovery_fraction(recovery_fraction: float, name: str = "recovery_fraction") -> None:

@@ -141,8 +141,8 @@ def test_settings_have_one_source_the_algo_config_is_the_two_component_configs()
                       center_cost_advantage=False, cost_units="episode", cost_terminal="end",
                       lagrangian_lr=0.5, bc_connected_horizon=7, max_kl=0.02, damping=0.2, cg_iters=4,
                       backtrack_coeff=0.5, max_backtracks=3, fvp_subsample=2, fisher="autograd", chunk_size=64,
-                      debias_dual=False, recovery_fraction=0.5, critic_lr=0.2, critic_iters=3, critic_history=4,
-                      critic_line_search=None)
+                      debias_dual=False, recovery_fraction=0.5, infeasible_step="hold", critic_lr=0.2,
+                      critic_iters=3, critic_history=4, critic_line_search=None)
     defaults = AlgoConfig()
     assert all(getattr(algo, f.name) != getattr(defaults, f.name) for f in dataclasses.fields(AlgoConfig)
                if f.name not in own)
@@ -664,6 +664,25 @@ def test_rejected_step_restores_the_actor_bit_for_bit_and_critic_fits_touch_only
     for p, q in zip(loss.actor_network.parameters(), before):
         assert torch.equal(p.detach().view(torch.int32), q.view(torch.int32))
     assert any(not torch.equal(p, q) for p, q in zip(loss.critic_network.parameters(), critics))
+
+
+def test_hold_keeps_the_actor_bit_for_bit_where_the_recovery_step_moves_it():
+    # J_c = 0.2 per step against d = 0.02 with a tiny trust region: no point is feasible
+    outs, moved = {}, {}
+    for mode in ("recovery", "hold"):
+        actor = make_actor()
+        update = make_update(actor, max_kl=1e-6, infeasible_step=mode)
+        before = actor_state(update.loss)
+        outs[mode] = update.step(make_batch(actor), fit_critics=False)
+        moved[mode] = any(not torch.equal(p.detach(), q) for p, q in zip(actor.parameters(), before))
+    assert int(outs["recovery"]["cpo_case"]) == CPOCase.INFEASIBLE_RECOVERY and moved["recovery"]
+    assert bool(outs["recovery"]["step_accepted"]) and float(outs["recovery"]["kl"]) > 0
+    hold = outs["hold"]
+    assert int(hold["cpo_case"]) == CPOCase.HOLD and not moved["hold"]
+    assert not bool(hold["step_accepted"]) and int(hold["backtracks"]) == 0 and float(hold["kl"]) == 0.0
+    assert float(hold["predicted_kl"]) == 0.0 and float(hold["surrogate_improvement"]) == 0.0
+    for key in ("episode_cost", "q", "s", "s_dual"):  # the same batch statistics either way
+        assert float(hold[key]) == float(outs["recovery"][key])
 
 
 def test_bc_only_update_moves_the_mean_towards_the_expert():

@@ -684,6 +684,7 @@ def test_bad_validation_options_are_named(override, message):
     ("algo.cost_terminal=stop", r"^algo\.cost_terminal must be continue, end or absorbing, got .stop."),
     ("algo.recovery_fraction=0", r"^algo\.recovery_fraction must be in \(0, 1\], got 0"),
     ("algo.recovery_fraction=1.5", r"^algo\.recovery_fraction must be in \(0, 1\], got 1\.5"),
+    ("algo.infeasible_step=stay", r"^algo\.infeasible_step must be one of recovery, hold, got .stay."),
 ])
 def test_bad_constraint_options_are_named(override, message):
     with pytest.raises(schema.ConfigError, match=message):
@@ -721,10 +722,11 @@ def test_a_faded_bc_term_is_logged_per_update_and_its_error_still_measured(tmp_p
 
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
-                   "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5")
+                   "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5",
+                   "algo.infeasible_step=hold")
     _, loss, update, _ = training.build(cfg)
     assert (loss.cost_units, loss.cost_terminal, update.debias_dual) == ("episode", "end", False)
-    assert update.recovery_fraction == 0.5
+    assert update.recovery_fraction == 0.5 and update.infeasible_step == "hold"
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
                    "progress=false", "total_frames=128")
     _, loss, update, _ = training.build(cfg)

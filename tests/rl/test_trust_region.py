@@ -685,6 +685,67 @@ def test_partial_recovery_by_hand_and_its_argument_checks():
     assert float(b @ x) == pytest.approx(-0.3)
 
 
+@pytest.mark.parametrize("case", list(CPOCase)[:4])
+def test_hold_is_zero_exactly_where_the_recovery_step_is_taken_and_changes_nothing_else(case):
+    # infeasible_step="hold" replaces only INFEASIBLE_RECOVERY, by x = 0; every other case
+    # is bit for bit the paper's step, with and without cross-fitted halves
+    rng = np.random.default_rng(2000 + int(case))
+    n_held = n_hidden = 0
+    for k in range(N_PROBLEMS):
+        h, g, b, delta = random_problem(rng)
+        c = c_for_case(case, h, b, delta, rng)
+        options = {}
+        if k % 2:  # halves whose noise may hide the cost direction (s~ <= 0) or not
+            noise = rng.normal(size=len(b)) * rng.uniform(0.0, 2.0) * np.linalg.norm(b)
+            options["halves"] = tuple((torch.tensor(u + v), torch.tensor(u - v))
+                                      for u, v in ((g, 0.0 * g), (b, noise)))
+        x_rec, case_rec, info_rec = solve_with(h, g, b, c, delta, **options)
+        x_hold, case_hold, info_hold = solve_with(h, g, b, c, delta, infeasible_step="hold", **options)
+        if case_rec is CPOCase.INFEASIBLE_RECOVERY:
+            assert case_hold is CPOCase.HOLD and not case_hold.current_policy_feasible
+            assert not x_hold.any()
+            assert info_hold["predicted_kl"] == info_hold["predicted_cost_change"] == 0.0
+            assert info_hold["s"] == info_rec["s"] and info_hold["s_dual"] == info_rec["s_dual"]
+            n_held += 1
+            n_hidden += info_rec["s_dual"] <= 0  # the branch of a cost direction the halves hide
+        else:
+            assert case_hold is case_rec
+            np.testing.assert_array_equal(x_hold, x_rec)
+            assert info_hold == info_rec
+    if case is CPOCase.INFEASIBLE_RECOVERY:
+        assert n_held == N_PROBLEMS and 0 < n_hidden < N_PROBLEMS
+    elif case is CPOCase.FEASIBLE_RECOVERY:  # a violated constraint whose halves hide b
+        assert n_held >= n_hidden > 0  # (the rest: c above the cross-fitted boundary)
+    else:
+        assert n_held == 0
+
+
+def test_hold_by_hand_and_its_argument_checks():
+    eye = torch.eye(2, dtype=torch.float64)
+    g, b = torch.tensor([1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 0.0], dtype=torch.float64)
+    # c = 2 > sqrt(2 delta s) = 1: the recovery step is -b, hold keeps the policy
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2)
+    assert case is CPOCase.INFEASIBLE_RECOVERY
+    torch.testing.assert_close(x, -b)
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, infeasible_step="hold")
+    assert case is CPOCase.HOLD and int(case) == 6
+    torch.testing.assert_close(x, torch.zeros(2, dtype=torch.float64))
+    # halves b +- (0, 3): s~ = 1 - 9 < 0 with c = 2 > 0, the sample recovery step; hold keeps it
+    up = torch.tensor([0.0, 3.0], dtype=torch.float64)
+    halves = ((g, g), (b + up, b - up))
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, halves=halves)
+    assert case is CPOCase.INFEASIBLE_RECOVERY and x.abs().sum() > 0
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, halves=halves, infeasible_step="hold")
+    assert case is CPOCase.HOLD and not x.any()
+    with pytest.raises(ValueError, match="^infeasible_step must be one of recovery, hold, got 'stay'"):
+        cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, infeasible_step="stay")
+    # with rho < 1 the partial recovery step comes first: nothing to hold
+    x, case, _ = cpo_step(g, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, infeasible_step="hold",
+                          recovery_fraction=0.6)
+    assert case is CPOCase.PARTIAL_RECOVERY
+    torch.testing.assert_close(x, torch.tensor([-0.6, 0.8], dtype=torch.float64))
+
+
 def test_trpo_step_is_sqrt_2delta_over_q_times_hinv_g_and_the_trust_region_optimum():
     rng = np.random.default_rng(8)
     for _ in range(N_PROBLEMS):
@@ -940,10 +1001,12 @@ def test_identical_halves_give_the_plain_step_in_every_case():
         if case is CPOCase.TRPO:
             continue
         partial = case is CPOCase.PARTIAL_RECOVERY
-        options = {"recovery_fraction": 0.7} if partial else {}
+        options = ({"recovery_fraction": 0.7} if partial else
+                   {"infeasible_step": "hold"} if case is CPOCase.HOLD else {})
         for _ in range(20):
             h, g, b, delta = random_problem(rng)
-            c = c_for_case(CPOCase.INFEASIBLE_RECOVERY if partial else case, h, b, delta, rng)
+            infeasible = partial or case is CPOCase.HOLD
+            c = c_for_case(CPOCase.INFEASIBLE_RECOVERY if infeasible else case, h, b, delta, rng)
             x, got, info = _solve_halves(h, (g, g), (b, b), c, delta, **options)
             x_ref, case_ref, _ = solve_with(h, g, b, c, delta, **options)
             assert got is case_ref is case

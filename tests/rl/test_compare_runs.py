@@ -28,10 +28,12 @@ def test_window_mean_and_shares_by_hand(cr):
     rows = [{"frames": 100, "x": 1.0, "train/cpo_case": 0, "train/s_dual": -1.0},
             {"frames": 200, "x": 3.0, "train/cpo_case": 1, "train/s_dual": 2.0},
             {"frames": 300, "x": None, "train/cpo_case": 5, "train/s_dual": 0.0},
-            {"frames": 400, "train/cpo_case": 2}]
+            {"frames": 400, "train/cpo_case": 2},
+            {"frames": 500, "train/cpo_case": 6},
+            {"frames": 600, "train/cpo_case": 3}]
     assert cr.window_mean(rows, "x", 100, 300) == 2.0  # None and missing values are skipped
     assert cr.window_mean(rows, "x", 201, 400) != cr.window_mean(rows, "x", 201, 400)  # NaN: none there
-    assert cr.infeasible_share(rows) == 0.5  # cases 0 and 5 of four
+    assert cr.infeasible_share(rows) == 0.5  # cases 0, 5 and 6 of six
     assert cr.undetected_cost_share(rows) == pytest.approx(2 / 3)  # s~ <= 0 in two of three
     assert math.isnan(cr.infeasible_share([{"frames": 1}]))
 

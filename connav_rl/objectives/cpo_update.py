@@ -383,7 +383,8 @@ class CPOUpdate:
             ``loss_cost_critic`` before the fit), plus ``cpo_case`` (int, a `CPOCase`),
             ``lambda``, ``nu``, ``q``, ``r``, ``s``, ``r_dual``, ``s_dual`` (the values the
             dual used), ``kl`` (the measured mean KL after the step, 0 when rejected),
-            ``step_accepted``, ``step_fraction``, ``backtracks``,
+            ``step_accepted``, ``step_fraction``, ``backtracks`` (false, 0 and 0 for
+            `CPOCase.HOLD`, which takes no step and no line search),
             ``surrogate_improvement``, ``cost_surrogate_change``, ``expected_improvement``,
             ``predicted_kl``, ``predicted_cost_change`` (``b.x`` of the step before the line
             search), ``action_speed`` and ``expert_speed`` (mean norms of the deterministic

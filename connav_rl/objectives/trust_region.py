@@ -325,7 +325,7 @@ def cpo_step(
         ``(x, case, info)``: the step ``[P]`` (to *add* to the old parameters), the
         `CPOCase`, and floats ``lam`` and ``nu`` (the dual solution; in
         `CPOCase.INFEASIBLE_RECOVERY` ``lam = 0`` and ``nu = sqrt(2 delta / s)`` is the
-        step length along ``-H^-1 b``), ``q``, ``r``, ``s``, ``c``, the model predictions
+        step length along ``-H^-1 b``; in `CPOCase.HOLD` both are 0), ``q``, ``r``, ``s``, ``c``, the model predictions
         ``expected_improvement = g.x``, ``predicted_cost_change = b.x``,
         ``predicted_kl = 0.5 x.H.x`` (from the CG identities, no extra product) and
         ``degenerate`` (1.0 when ``q`` or ``s`` was numerically zero or non-finite and a
@@ -334,8 +334,9 @@ def cpo_step(
     Degenerate inputs are handled as in `cpo_dual`; with ``halves``, a violated constraint
     whose cross-fitted ``s~`` is not positive (no cost direction survives the cross-fit)
     takes the recovery step along the sample ``-H^-1 b`` (with ``recovery_fraction < 1``:
-    `cpo_dual` of the sample ``q``, ``r``, ``s``), flagged ``degenerate``; so does a
-    cross-fitted partial step that would not lower the sample cost model ``b.x``.
+    `cpo_dual` of the sample ``q``, ``r``, ``s``; with ``infeasible_step="hold"``: x = 0),
+    flagged ``degenerate``; so does a cross-fitted partial step that would not lower the
+    sample cost model ``b.x``.
 
     Raises:
         ValueError: ``max_kl`` is not a positive finite number, shapes disagree, or
@@ -408,16 +409,16 @@ def cpo_step(
         # no cost direction detectable across the halves: recover along the sample -H^-1 b,
         # or with rho < 1 solve the problem of the sample scalars (partial recovery if infeasible)
         if recovery_fraction < 1.0:
-            return result(*sample_dual())
-        if infeasible_step == "hold":
-            return result(0.0, 0.0, CPOCase.HOLD, 0.0, 0.0, True)
-        nu = math.sqrt(2.0 * delta / s)
-        return result(0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, nu, True)
-    a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
-    if halves is not None and case == CPOCase.PARTIAL_RECOVERY and not a * r + e * s < 0.0:
-        # the cross-fitted partial step would not lower the sample cost model, which the line
-        # search requires of an infeasible policy: take the sample scalars' partial step
-        a, e, case, lam, nu, degenerate = sample_dual()
+            a, e, case, lam, nu, degenerate = sample_dual()
+        else:
+            nu = math.sqrt(2.0 * delta / s)
+            a, e, case, lam, degenerate = 0.0, -nu, CPOCase.INFEASIBLE_RECOVERY, 0.0, True
+    else:
+        a, e, case, lam, nu, degenerate = cpo_dual(q, r_dual, s_dual, c_val, delta, recovery_fraction)
+        if halves is not None and case == CPOCase.PARTIAL_RECOVERY and not a * r + e * s < 0.0:
+            # the cross-fitted partial step would not lower the sample cost model, which the line
+            # search requires of an infeasible policy: take the sample scalars' partial step
+            a, e, case, lam, nu, degenerate = sample_dual()
     if case == CPOCase.INFEASIBLE_RECOVERY and infeasible_step == "hold":
         return result(0.0, 0.0, CPOCase.HOLD, 0.0, 0.0, degenerate)
     if case == CPOCase.INFEASIBLE_RECOVERY and e:

@@ -681,6 +681,7 @@ def test_hold_keeps_the_actor_bit_for_bit_where_the_recovery_step_moves_it():
     assert int(hold["cpo_case"]) == CPOCase.HOLD and not moved["hold"]
     assert not bool(hold["step_accepted"]) and int(hold["backtracks"]) == 0 and float(hold["kl"]) == 0.0
     assert float(hold["predicted_kl"]) == 0.0 and float(hold["surrogate_improvement"]) == 0.0
+    assert float(hold["cost_surrogate_change"]) == 0.0
     for key in ("episode_cost", "q", "s", "s_dual"):  # the same batch statistics either way
         assert float(hold[key]) == float(outs["recovery"][key])
 

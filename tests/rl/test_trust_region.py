@@ -744,6 +744,15 @@ def test_hold_by_hand_and_its_argument_checks():
                           recovery_fraction=0.6)
     assert case is CPOCase.PARTIAL_RECOVERY
     torch.testing.assert_close(x, torch.tensor([-0.6, 0.8], dtype=torch.float64))
+    # ... but its fallback without a reward direction (g = 0) is the recovery step, held too,
+    # whether the halves hide the cost direction or not
+    zero = torch.zeros(2, dtype=torch.float64)
+    for options in ({}, {"halves": ((zero, zero), (b + up, b - up))}):
+        x, case, _ = cpo_step(zero, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, recovery_fraction=0.6, **options)
+        assert case is CPOCase.INFEASIBLE_RECOVERY and x.abs().sum() > 0
+        x, case, _ = cpo_step(zero, b, 2.0, lambda v: eye @ v, 0.5, cg_iters=2, recovery_fraction=0.6,
+                              infeasible_step="hold", **options)
+        assert case is CPOCase.HOLD and not x.any()
 
 
 def test_trpo_step_is_sqrt_2delta_over_q_times_hinv_g_and_the_trust_region_optimum():

@@ -4,7 +4,7 @@ total_frames: 2000000
 num_envs: 64
 expert: shipped
 checkpoint_every: 10
-resume: /work/main/results/runs_batch8192_kl004/trpo_bc_n3_s0
+resume: results/runs_batch8192_kl004/trpo_bc_n3_s0
 progress: 'False'
 threads: 1
 collect_ahead: true

@@ -111,7 +111,8 @@ def _check_run_dir(run_dir: Path, algo: str, updates: int, seed: int = 0) -> lis
         assert 0 <= row["train/success_rate"] <= 1 and 0 <= row["train/connectivity_rate"] <= 1
         assert row["train/episode_cost"] >= 0 and row["timesteps_per_s"] > 0
         assert row["train/kl"] >= 0
-        # CPOCase: 0-3 are the CPO cases, 4 the TRPO step (5, the partial recovery step, is off here)
+        # CPOCase: 0-3 are the CPO cases, 4 the TRPO step (5, the partial recovery step, and 6, the held
+        # policy, are off here)
         trpo = algo in ("trpo_bc", "trpo_lag_bc")
         assert row["train/cpo_case"] == 4 if trpo else row["train/cpo_case"] in (0, 1, 2, 3)
         assert ("train/lagrange_multiplier" in row) == (algo == "trpo_lag_bc")

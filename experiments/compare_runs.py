@@ -7,8 +7,8 @@ Usage (repository root): ``python experiments/compare_runs.py --a results/runs/c
 Per run, the mean of each training-batch metric (``train/*`` of `metrics.jsonl`, the
 stochastic policy) over the updates with ``frames`` in the window, the share of all of a run's
 updates whose trust region held no feasible point (``infeasible_share``: `CPOCase` 0, the
-recovery step, 5, the partial recovery step, or 6, the held policy), the share of them whose cross-fitted
-``s~`` was not positive (``undetected_cost_share``: the two halves of the batch disagreed on
+recovery step, 5, the partial recovery step, or 6, the held policy), the share of them whose
+cross-fitted ``s~`` was not positive (``undetected_cost_share``: the two halves of the batch disagreed on
 the cost direction), and the per-batch phase
 seconds (``time_*``, the update's arithmetic on a machine shared with other jobs: compare
 the groups only when they ran side by side). Per group, the mean and standard deviation

@@ -24,8 +24,7 @@ When no point of the trust region satisfies the constraint, ``recovery_fraction`
 (experimental, not in the paper) replaces the recovery step by the LQCLP solution with
 ``c`` lowered to ``rho sqrt(2 delta s)`` (`partial_recovery_target`), and
 ``infeasible_step="hold"`` (experimental, not in the paper) keeps the policy instead
-(`CPOCase.HOLD`): when one batch's cost gradient is noise, the recovery step along it is a
-random step of the full trust-region size.
+(`CPOCase.HOLD`, ``x = 0``).
 
 References: J. Achiam, D. Held, A. Tamar, P. Abbeel, "Constrained Policy Optimization",
 ICML 2017 (section 6.1 and appendix 10.2, Theorem 2; feasibility recovery, section 6.2);
@@ -325,8 +324,8 @@ def cpo_step(
         ``(x, case, info)``: the step ``[P]`` (to *add* to the old parameters), the
         `CPOCase`, and floats ``lam`` and ``nu`` (the dual solution; in
         `CPOCase.INFEASIBLE_RECOVERY` ``lam = 0`` and ``nu = sqrt(2 delta / s)`` is the
-        step length along ``-H^-1 b``; in `CPOCase.HOLD` both are 0), ``q``, ``r``, ``s``, ``c``, the model predictions
-        ``expected_improvement = g.x``, ``predicted_cost_change = b.x``,
+        step length along ``-H^-1 b``; in `CPOCase.HOLD` both are 0), ``q``, ``r``, ``s``,
+        ``c``, the model predictions ``expected_improvement = g.x``, ``predicted_cost_change = b.x``,
         ``predicted_kl = 0.5 x.H.x`` (from the CG identities, no extra product) and
         ``degenerate`` (1.0 when ``q`` or ``s`` was numerically zero or non-finite and a
         fallback step was returned; see below).

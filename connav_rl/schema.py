@@ -100,12 +100,16 @@ class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
         lambda_e_fade: experimental, off: team timesteps over which the BC weight falls
             linearly from ``lambda_e`` to 0 (`connav_rl.training.faded_lambda_e`); 0 keeps
             ``lambda_e`` constant, as the paper does.
+        cost_window: experimental, off: the CPO step's J_c is that of the last this many
+            batches pooled (`connav_rl.training.pooled_cost`), not of its own batch alone;
+            1 is the paper's per-batch J_c.
     """
 
     name: str = "cpo_bc"
     frames_per_batch: int = 2048
     bc_pretrain: BCPretrainConfig = field(default_factory=BCPretrainConfig)
     lambda_e_fade: int = 0
+    cost_window: int = 1
 
 
 def validate_algo(algo) -> None:
@@ -211,6 +215,8 @@ def validate_train(cfg) -> None:
     if algo.lambda_e_fade > 0 and algo.lambda_e <= 0:
         raise ConfigError(f"algo.lambda_e_fade={algo.lambda_e_fade} fades the BC term, which algo "
                           f"{algo.name} (lambda_e = {algo.lambda_e}) does not have; set algo.lambda_e_fade=0")
+    if algo.cost_window < 1:
+        raise ConfigError(f"algo.cost_window must be >= 1 (1: each batch's own J_c), got {algo.cost_window}")
     _check_keys(algo.bc_pretrain, BCPretrainConfig, "algo.bc_pretrain.")
     pre = BCPretrainConfig(**{f.name: algo.bc_pretrain[f.name] for f in fields(BCPretrainConfig)})
     try:

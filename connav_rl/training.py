@@ -13,8 +13,8 @@ rows are described with the command, `connav_rl.train`.
 Checkpoints are written atomically (`connav_rl.runlog.save_checkpoint`) every
 ``checkpoint_every`` updates and at the end: actor and both critics, the update and frame
 counters, the wall time, the torch and numpy RNG states, the validation state (best actor
-and score), the resolved config and the logger's run id (a resumed run continues the
-same wandb run at the global step ``frames``); everything in them loads with
+and score), the resolved config, the logger's run id (a resumed run continues the
+same wandb run at the global step ``frames``) and the J_c window of ``algo.cost_window``; everything in them loads with
 ``torch.load(weights_only=True)``. There is no optimiser state to keep: the step is a
 trust-region solve and each critic fit builds a fresh L-BFGS. Resuming from one (its
 checks, the resumed config, the rows it keeps) is `connav_rl.resume`.
@@ -27,6 +27,7 @@ import json
 import math
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -36,6 +37,8 @@ from connav_rl import schema
 from connav_rl.resume import VALIDATION_FILE, cli_overrides, load_resume, resumed_config, rows_to_keep, write_kept_rows
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from tensordict import TensorDict
 
     from connav_rl.envs import ConnavEnv
@@ -84,6 +87,24 @@ def faded_lambda_e(lambda_e: float, fade_frames: int, frames: int) -> float:
     return lambda_e * max(0.0, 1.0 - frames / fade_frames)
 
 
+def pooled_cost(window: Sequence[tuple[float, float]]) -> float:
+    """J_c of the batches in `window` taken as one batch (``algo.cost_window``, experimental).
+
+    Args:
+        window: ``(J_c, n)`` per batch: its J_c in the constraint's units and the
+            normaliser of that estimate (team timesteps per step, episodes per episode),
+            both from `CPOLoss.cost_stats`.
+
+    Returns:
+        ``sum_i n_i J_i / sum_i n_i``: the mean cost of all the window's team timesteps
+        (per step) or of all its episodes (per episode).
+    """
+    total = sum(n for _, n in window)
+    if not window or total <= 0:
+        raise ValueError(f"window: needs a batch with a positive normaliser, got {list(window)}")
+    return sum(j * n for j, n in window) / total
+
+
 def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
     """The env, the loss module (holding actor and critics), its Algorithm 1 update and the expert (or None).
 
@@ -126,7 +147,8 @@ ENV_CONFIG_FILE = "env_config.json"
 """The run directory's record of the full `connav_env.EnvConfig` the run trained on."""
 
 CHECKPOINT_KEYS = ("loss", "frames", "updates", "wall_time", "rng", "config")
-"""Entries every training checkpoint holds (``validation`` and ``logger_id`` may be missing)."""
+"""Entries every training checkpoint holds (``validation``, ``logger_id`` and ``cost_window``
+may be missing)."""
 
 LOG_FILE = "train.log"
 """The run directory's log: the start lines, the plain progress lines and the summary."""
@@ -144,10 +166,11 @@ LOSS_METRICS = {"kl": "kl", "cpo_case": "cpo_case", "lambda": "lambda", "nu": "n
                 "predicted_cost_change_dual": "predicted_cost_change_dual",
                 "action_speed": "action_speed", "expert_speed": "expert_speed", "bc_share": "bc_share",
                 "predicted_kl": "predicted_kl", "ev_critic": "ev_critic",
-                "ev_cost_critic": "ev_cost_critic"}
-"""`CPOUpdate.step` outputs logged as ``train/<name>``. The loss's ``episode_cost`` is the
-batch estimate J_c that the CPO step used; ``train/episode_cost`` is the mean cost of the
-episodes that ended."""
+                "ev_cost_critic": "ev_cost_critic", "J_c_window": "J_c_window"}
+"""`CPOUpdate.step` outputs logged as ``train/<name>``. ``train/J_c`` is the batch's own
+estimate of J_c (`CPOLoss.cost_stats`); with ``algo.cost_window`` > 1, ``train/J_c_window``
+is the pooled J_c of the window that the CPO step used instead (and ``constraint_violation``
+is that minus d). ``train/episode_cost`` is the mean cost of the episodes that ended."""
 
 
 
@@ -262,6 +285,9 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     model_cfg = ModelConfig()  # what build's make_actor(env_cfg) builds the actor with
     frames, updates, wall = 0, 0, 0.0
     logger_id = None
+    # (J_c, normaliser) of the last algo.cost_window batches, oldest first (pooled_cost)
+    cost_window: deque[tuple[float, float]] = deque(maxlen=cfg.algo.cost_window)
+    pool_cost = cfg.algo.cost_window > 1 and loss.cost_critic_network is not None
     # validation state: frames of the last validation, best score, its frames, updates and actor's weights
     val: dict = {"frames": 0, "score": None, "best_frames": None, "best_updates": None, "best_actor": None}
 
@@ -280,6 +306,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
                                      f"({str(err).strip().splitlines()[0]})") from err
         frames, updates, wall = state["frames"], state["updates"], state["wall_time"]
         logger_id = state.get("logger_id")
+        cost_window.extend(tuple(pair) for pair in state.get("cost_window", []))
         runlog.set_rng_state(state["rng"])
         env.set_seed(cfg.seed + 1_000_003 * updates)  # fresh episodes, reproducibly
         val.update(state.get("validation") or {})
@@ -312,7 +339,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         runlog.save_checkpoint(ckpt, {"loss": loss.state_dict(), "frames": frames,
                                       "updates": updates, "wall_time": wall,
                                       "rng": runlog.rng_state(), "config": resolved,
-                                      "validation": val, "logger_id": runlog.logger_id(logger)})
+                                      "validation": val, "logger_id": runlog.logger_id(logger),
+                                      "cost_window": [list(pair) for pair in cost_window]})
 
     def validation_step() -> None:
         """Validate the current actor; keep it as `BEST_POLICY_FILE` when it beats the best."""
@@ -352,7 +380,12 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             t_labelled = time.perf_counter()
             if cfg.algo.lambda_e_fade:
                 loss.lambda_e = faded_lambda_e(cfg.algo.lambda_e, cfg.algo.lambda_e_fade, frames)
-            out = update.step(batch, fit_critics=False)
+            pooled = None
+            if pool_cost:
+                stats = loss.cost_stats(batch)
+                cost_window.append((stats.episode_cost, stats.normaliser))
+                pooled = pooled_cost(cost_window)
+            out = update.step(batch, episode_cost=pooled, fit_critics=False)
             # the policy has stepped: the next batch is on-policy already, so it is collected
             # while the critics are fitted (collect_ahead; the same batches either way)
             ahead: dict = {}
@@ -371,6 +404,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             if "error" in ahead:
                 raise ahead["error"]
             values = {**{k: float(v) for k, v in out.items()}, **fitted}
+            if pooled is not None:  # train/J_c stays the batch's own estimate
+                values["J_c_window"], values["episode_cost"] = pooled, cost_window[-1][0]
             phases = {"time_collect": time_collect, "time_expert": t_labelled - t_collected,
                       **{k: v for k, v in values.items() if k.startswith("time_")},
                       "time_critics": time_critics}

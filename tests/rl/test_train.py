@@ -721,6 +721,42 @@ def test_a_faded_bc_term_is_logged_per_update_and_its_error_still_measured(tmp_p
                                                                else 0.0 for i, r in enumerate(rows)])
 
 
+def test_pooled_cost_by_hand():
+    assert training.pooled_cost([(0.1, 2048.0)]) == pytest.approx(0.1)  # one batch: its own J_c
+    assert training.pooled_cost([(0.1, 2048.0), (0.3, 2048.0)]) == pytest.approx(0.2)
+    assert training.pooled_cost([(1.0, 1.0), (0.0, 3.0)]) == pytest.approx(0.25)  # per episode: 1 of 4 episodes
+    with pytest.raises(ValueError, match=r"^window: needs a batch"):
+        training.pooled_cost([])
+
+
+def test_bad_cost_window_is_named():
+    with pytest.raises(schema.ConfigError, match=r"^algo\.cost_window must be >= 1 \(1: each batch's own J_c\), got 0"):
+        schema.validate_train(_compose("algo.cost_window=0"))
+
+
+def test_a_pooled_cost_decides_the_step_logs_both_estimates_and_survives_resume(tmp_path, expert_path):
+    base = ["algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
+            "progress=false", "checkpoint_every=1", "algo.cost_window=3"]
+    run_dir = tmp_path / "run"
+    training.run(_compose(*base, f"total_frames={4 * FPB}"), run_dir)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    rows = _rows(run_dir)
+    j_c = [r["train/J_c"] for r in rows]
+    assert [pair[0] for pair in state["cost_window"]] == pytest.approx(j_c[-3:])  # the last 3 batches
+    assert [pair[1] for pair in state["cost_window"]] == [FPB] * 3  # per step: team timesteps
+    training.run(_compose(*base, f"total_frames={6 * FPB}", f"resume={run_dir}"), run_dir)
+    rows = _rows(run_dir)
+    j_c = [r["train/J_c"] for r in rows]
+    assert len(rows) == 6 and len(set(j_c)) > 1  # the batches' own estimates differ
+    for k, row in enumerate(rows):  # the window runs on across the resume at update 4
+        pooled = sum(j_c[max(0, k - 2):k + 1]) / len(j_c[max(0, k - 2):k + 1])
+        assert row["train/J_c_window"] == pytest.approx(pooled), k
+        assert row["train/constraint_violation"] == pytest.approx(pooled - 0.02), k  # the step's c
+    for k in (1, 2, 3, 5):  # the measured change stays that of the batches' own estimates
+        assert rows[k]["train/J_c_change"] == pytest.approx(j_c[k] - j_c[k - 1]), k
+    assert rows[4]["train/J_c_change"] is None  # NaN: no previous batch in the resumed process
+
+
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5",

@@ -13,9 +13,9 @@ rows are described with the command, `connav_rl.train`.
 Checkpoints are written atomically (`connav_rl.runlog.save_checkpoint`) every
 ``checkpoint_every`` updates and at the end: actor and both critics, the update and frame
 counters, the wall time, the torch and numpy RNG states, the validation state (best actor
-and score), the resolved config, the logger's run id (a resumed run continues the
-same wandb run at the global step ``frames``) and the J_c window of ``algo.cost_window``; everything in them loads with
-``torch.load(weights_only=True)``. There is no optimiser state to keep: the step is a
+and score), the resolved config, the logger's run id (a resumed run continues the same
+wandb run at the global step ``frames``) and the J_c window of ``algo.cost_window``;
+everything in them loads with ``torch.load(weights_only=True)``. There is no optimiser state to keep: the step is a
 trust-region solve and each critic fit builds a fresh L-BFGS. Resuming from one (its
 checks, the resumed config, the rows it keeps) is `connav_rl.resume`.
 """

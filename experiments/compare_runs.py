@@ -9,7 +9,8 @@ stochastic policy) over the updates with ``frames`` in the window, the share of 
 updates whose trust region held no feasible point (``infeasible_share``: `CPOCase` 0, the
 recovery step, 5, the partial recovery step, or 6, the held policy), the share of them whose
 cross-fitted ``s~`` was not positive (``undetected_cost_share``: the two halves of the batch disagreed on
-the cost direction), and the per-batch phase
+the cost direction), the share whose step saw the constraint violated (``violated_share``:
+``train/constraint_violation`` > 0, the c of the step, pooled under ``algo.cost_window``), and the per-batch phase
 seconds (``time_*``, the update's arithmetic on a machine shared with other jobs: compare
 the groups only when they ran side by side). Per group, the mean and standard deviation
 over runs; per metric, Welch's t statistic of the difference of the group means (|t| well
@@ -60,6 +61,12 @@ def undetected_cost_share(rows: list[dict]) -> float:
     return sum(v <= 0 for v in values) / len(values) if values else math.nan
 
 
+def violated_share(rows: list[dict]) -> float:
+    """Share of a run's updates (rows with ``train/constraint_violation``) whose step saw ``c > 0`` (NaN when none)."""
+    values = [r["train/constraint_violation"] for r in rows if r.get("train/constraint_violation") is not None]
+    return sum(v > 0 for v in values) / len(values) if values else math.nan
+
+
 def welch_t(a: list[float], b: list[float]) -> float:
     """Welch's t statistic of ``mean(b) - mean(a)`` (NaN with fewer than 2 values a group)."""
     if len(a) < 2 or len(b) < 2:
@@ -104,6 +111,7 @@ def main() -> None:
     for g in groups:
         per_run[g]["infeasible_share"] = [infeasible_share(r) for r in rows[g]]
         per_run[g]["undetected_cost_share"] = [undetected_cost_share(r) for r in rows[g]]
+        per_run[g]["violated_share"] = [violated_share(r) for r in rows[g]]
     result = {"a": [str(p) for p in args.a], "b": [str(p) for p in args.b], "window": [lo, hi],
               "training": compare(per_run["a"], per_run["b"])}
     if args.evals:

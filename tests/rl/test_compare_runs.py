@@ -25,9 +25,9 @@ def test_welch_t_is_scipys_unequal_variance_t_of_b_minus_a(cr):
 
 
 def test_window_mean_and_shares_by_hand(cr):
-    rows = [{"frames": 100, "x": 1.0, "train/cpo_case": 0, "train/s_dual": -1.0},
-            {"frames": 200, "x": 3.0, "train/cpo_case": 1, "train/s_dual": 2.0},
-            {"frames": 300, "x": None, "train/cpo_case": 5, "train/s_dual": 0.0},
+    rows = [{"frames": 100, "x": 1.0, "train/cpo_case": 0, "train/s_dual": -1.0, "train/constraint_violation": 0.1},
+            {"frames": 200, "x": 3.0, "train/cpo_case": 1, "train/s_dual": 2.0, "train/constraint_violation": 0.0},
+            {"frames": 300, "x": None, "train/cpo_case": 5, "train/s_dual": 0.0, "train/constraint_violation": -0.1},
             {"frames": 400, "train/cpo_case": 2},
             {"frames": 500, "train/cpo_case": 6},
             {"frames": 600, "train/cpo_case": 3}]
@@ -36,6 +36,8 @@ def test_window_mean_and_shares_by_hand(cr):
     assert cr.infeasible_share(rows) == 0.5  # cases 0, 5 and 6 of six
     assert cr.undetected_cost_share(rows) == pytest.approx(2 / 3)  # s~ <= 0 in two of three
     assert math.isnan(cr.infeasible_share([{"frames": 1}]))
+    assert cr.violated_share(rows) == pytest.approx(1 / 3)  # c > 0 in one of three (c = 0 is feasible)
+    assert math.isnan(cr.violated_share([{"frames": 1}]))
 
 
 def _run(folder: Path, name: str, success: list[float], evals: Path, test_success: float) -> Path:

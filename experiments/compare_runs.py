@@ -10,7 +10,9 @@ updates whose trust region held no feasible point (``infeasible_share``: `CPOCas
 recovery step, 5, the partial recovery step, or 6, the held policy), the share of them whose
 cross-fitted ``s~`` was not positive (``undetected_cost_share``: the two halves of the batch disagreed on
 the cost direction), the share whose step saw the constraint violated (``violated_share``:
-``train/constraint_violation`` > 0, the c of the step, pooled under ``algo.cost_window``), and the per-batch phase
+``train/constraint_violation`` > 0, the c of the step, pooled under ``algo.cost_window``), under
+``algo.cost_window`` the share where the pooled c and the batch's own c differ in sign
+(``window_flip_share``), and the per-batch phase
 seconds (``time_*``, the update's arithmetic on a machine shared with other jobs: compare
 the groups only when they ran side by side). Per group, the mean and standard deviation
 over runs; per metric, Welch's t statistic of the difference of the group means (|t| well
@@ -67,6 +69,18 @@ def violated_share(rows: list[dict]) -> float:
     return sum(v > 0 for v in values) / len(values) if values else math.nan
 
 
+def window_flip_share(rows: list[dict]) -> float:
+    """Share of a run's updates (rows with ``train/J_c_window``) whose pooled c and own c differ in sign.
+
+    The pooled c is ``train/constraint_violation`` = J_c_window - d, the batch's own
+    ``train/J_c - d``; NaN when no row has a pooled J_c.
+    """
+    flips = [(r["train/constraint_violation"] > 0)
+             != (r["train/J_c"] - r["train/J_c_window"] + r["train/constraint_violation"] > 0)
+             for r in rows if r.get("train/J_c_window") is not None]
+    return sum(flips) / len(flips) if flips else math.nan
+
+
 def welch_t(a: list[float], b: list[float]) -> float:
     """Welch's t statistic of ``mean(b) - mean(a)`` (NaN with fewer than 2 values a group)."""
     if len(a) < 2 or len(b) < 2:
@@ -112,6 +126,7 @@ def main() -> None:
         per_run[g]["infeasible_share"] = [infeasible_share(r) for r in rows[g]]
         per_run[g]["undetected_cost_share"] = [undetected_cost_share(r) for r in rows[g]]
         per_run[g]["violated_share"] = [violated_share(r) for r in rows[g]]
+        per_run[g]["window_flip_share"] = [window_flip_share(r) for r in rows[g]]
     result = {"a": [str(p) for p in args.a], "b": [str(p) for p in args.b], "window": [lo, hi],
               "training": compare(per_run["a"], per_run["b"])}
     if args.evals:

@@ -38,6 +38,12 @@ def test_window_mean_and_shares_by_hand(cr):
     assert math.isnan(cr.infeasible_share([{"frames": 1}]))
     assert cr.violated_share(rows) == pytest.approx(1 / 3)  # c > 0 in one of three (c = 0 is feasible)
     assert math.isnan(cr.violated_share([{"frames": 1}]))
+    pooled = [{"train/J_c": 0.03, "train/J_c_window": 0.01, "train/constraint_violation": -0.01},  # d = 0.02: flip
+              {"train/J_c": 0.03, "train/J_c_window": 0.025, "train/constraint_violation": 0.005},  # both violated
+              {"train/J_c": 0.01, "train/J_c_window": 0.03, "train/constraint_violation": 0.01},  # flip
+              {"train/J_c": 0.01}]  # no pooled J_c: not counted
+    assert cr.window_flip_share(pooled) == pytest.approx(2 / 3)
+    assert math.isnan(cr.window_flip_share(rows))
 
 
 def _run(folder: Path, name: str, success: list[float], evals: Path, test_success: float) -> Path:

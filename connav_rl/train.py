@@ -11,14 +11,16 @@ both critics by L-BFGS (`connav_rl.training`). ``algo`` is ``cpo``, ``trpo_bc`` 
 The run directory (``runs/<algo>_n<N>_s<seed>/<time>`` or a multirun subdir) holds:
 ``config.yaml`` (resolved), ``metrics.jsonl`` (one row per update: frames, average
 episode reward and cost, success / connectivity rates, travel time, KL, CPO case, BC
-loss, timesteps per second; ``train/J_c`` is the batch estimate of the constraint value
-that the CPO step used), ``checkpoint.pt`` and ``policy.pt`` (the final actor as a policy
+loss, timesteps per second; ``train/J_c`` is the batch's estimate of the constraint value,
+the one the CPO step used unless ``algo.cost_window`` > 1 pools it with the previous batches'
+as ``train/J_c_window``), ``checkpoint.pt`` and ``policy.pt`` (the final actor as a policy
 file, `connav_rl.policy_file`: weights, env constants, model sizes and the run's config),
 and with ``algo.bc_pretrain.rounds > 0`` ``bc_pretrain.json`` (the warm start's rounds,
 `connav_rl.bc_pretrain.pretrain`).
 
 Per update, the constraint's log (``train/*``): ``J_c`` (in the units of
-``algo.cost_units``; the limit d is ``algo.cost_limit``), ``constraint_violation`` (c),
+``algo.cost_units``; the limit d is ``algo.cost_limit``), ``constraint_violation`` (c, the
+step's: from ``J_c_window`` where it is logged),
 ``cpo_case``, ``lambda``, ``nu``, ``q``, ``r``, ``s`` (one batch) and ``r_dual``,
 ``s_dual`` (cross-fitted, what the dual used), ``predicted_cost_change`` (``b.x``) and
 ``predicted_cost_change_dual`` (its cross-fitted estimate), ``J_c_change`` (the measured

@@ -755,6 +755,12 @@ def test_a_pooled_cost_decides_the_step_logs_both_estimates_and_survives_resume(
     for k in (1, 2, 3, 5):  # the measured change stays that of the batches' own estimates
         assert rows[k]["train/J_c_change"] == pytest.approx(j_c[k] - j_c[k - 1]), k
     assert rows[4]["train/J_c_change"] is None  # NaN: no previous batch in the resumed process
+    # train/J_c is the quantity of a run without the window: its first update pools one batch,
+    # so both runs take the same first step and collect the same second batch
+    plain = tmp_path / "plain"
+    training.run(_compose(*base[:-1], f"total_frames={2 * FPB}"), plain)
+    assert [r["train/J_c"] for r in _rows(plain)] == pytest.approx(j_c[:2])
+    assert "train/J_c_window" not in _rows(plain)[0]
 
 
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):

@@ -405,7 +405,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
                 raise ahead["error"]
             values = {**{k: float(v) for k, v in out.items()}, **fitted}
             if pooled is not None:  # train/J_c stays the batch's own estimate
-                values["J_c_window"], values["episode_cost"] = pooled, cost_window[-1][0]
+                values["J_c_window"], values["episode_cost"] = pooled, stats.episode_cost
             phases = {"time_collect": time_collect, "time_expert": t_labelled - t_collected,
                       **{k: v for k, v in values.items() if k.startswith("time_")},
                       "time_critics": time_critics}

@@ -342,6 +342,11 @@ class ValueNet(nn.Module):
     keeping every output unchanged (the "preserving outputs" step of Pop-Art, van Hasselt
     et al. 2016), the way rllab's L-BFGS baselines normalise their outputs.
 
+    Each linear layer k of the MLP reads its input minus the buffer ``centre<k>`` (``[D]``
+    for the first, the width below for the others): zeros, the paper's plain MLP, unless
+    `centre_inputs` moves them to a batch's means (output-preserving too; experimental,
+    ``docs/DECISIONS.md`` section 27).
+
     Args:
         cfg: the environment's constants (N, beams, units).
         model_cfg: layer sizes; defaults to `ModelConfig()`.
@@ -354,6 +359,19 @@ class ValueNet(nn.Module):
         self.mlp = tanh_mlp(cfg.obs_dim, model_cfg.value_hidden, 1, VALUE_OUT_GAIN)
         self.register_buffer("out_loc", torch.zeros(()))
         self.register_buffer("out_scale", torch.ones(()))
+        self.linear_layers = [m for m in self.mlp if isinstance(m, nn.Linear)]
+        for k, layer in enumerate(self.linear_layers):
+            self.register_buffer(f"centre{k}", torch.zeros(layer.in_features))
+
+    def centres(self) -> list[torch.Tensor]:
+        """The buffers ``centre<k>``, one per linear layer of ``mlp``, in order."""
+        return [getattr(self, f"centre{k}") for k in range(len(self.linear_layers))]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # a state dict saved before the centres existed is one of the plain, uncentred MLP
+        for k, centre in enumerate(self.centres()):
+            state_dict.setdefault(f"{prefix}centre{k}", torch.zeros_like(centre))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Value of each robot's observation.
@@ -364,7 +382,19 @@ class ValueNet(nn.Module):
         Returns:
             ``[*, 1]`` values.
         """
-        return self.out_loc + self.out_scale * self.mlp(self.scaler(obs))
+        return self.out_loc + self.out_scale * self._mlp(self.scaler(obs))
+
+    def _mlp(self, x: torch.Tensor, inputs: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """``mlp`` with each linear layer's input centred; appends those inputs to ``inputs``."""
+        centres = iter(self.centres())
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                if inputs is not None:
+                    inputs.append(x)
+                x = layer(x - next(centres))
+            else:
+                x = layer(x)
+        return x
 
     @torch.no_grad()
     def renormalize(self, targets: torch.Tensor) -> float:
@@ -391,6 +421,26 @@ class ValueNet(nn.Module):
         self.out_scale.copy_(s1)
         return float(s1)
 
+    @torch.no_grad()
+    def centre_inputs(self, obs: torch.Tensor) -> None:
+        """Move every ``centre<k>`` to the mean input of layer k over ``obs``, keeping V unchanged.
+
+        Layer by layer from the first: with old centre ``m0`` and new ``m1`` the layer's bias
+        becomes ``b' = b + W (m1 - m0)``, so ``W (x - m1) + b' = W (x - m0) + b`` for every
+        input ``x``; the layers above then see the same inputs as before, so their means are
+        those of the unchanged net. A fit on centred inputs has no gradient term along the
+        inputs' common mean, the term ``(sum of the errors) * mean`` that moves every row of
+        a layer the same way on uncentred ones (docs/DECISIONS.md, section 27).
+
+        Args:
+            obs: ``[*, D]`` raw observations of a batch.
+        """
+        inputs: list[torch.Tensor] = []
+        self._mlp(self.scaler(obs).reshape(-1, self.centre0.shape[0]), inputs)
+        for layer, centre, x in zip(self.linear_layers, self.centres(), inputs):
+            m1 = x.mean(0)
+            layer.bias.add_(layer.weight @ (m1 - centre))
+            centre.copy_(m1)
 
 def make_actor(cfg: EnvConfig, model_cfg: ModelConfig | None = None) -> ProbabilisticActor:
     """The shared stochastic policy pi_theta = N(a_mean(o), exp(a_logstd)) as a TorchRL actor.

@@ -119,6 +119,10 @@ class CPOUpdateConfig:
         critic_line_search: L-BFGS ``line_search_fn``: ``"strong_wolfe"`` (``critic_lr`` is
             the line search's first trial) or None (every step is exactly ``critic_lr``
             times the L-BFGS direction).
+        critic_centre_inputs: before each fit, centre the input of every linear layer of a
+            critic on its mean over the batch (`connav_rl.models.ValueNet.centre_inputs`,
+            output-preserving; experimental, ``docs/DECISIONS.md`` section 27); off, the
+            paper's plain MLP.
     """
 
     max_kl: float = 0.01
@@ -136,6 +140,7 @@ class CPOUpdateConfig:
     critic_iters: int = 20
     critic_history: int = 10
     critic_line_search: str | None = "strong_wolfe"
+    critic_centre_inputs: bool = False
 
     def validate(self, prefix: str = "") -> None:
         """Range checks.
@@ -166,6 +171,9 @@ class CPOUpdateConfig:
         if self.critic_line_search not in ("strong_wolfe", None):
             raise ValueError(f"{prefix}critic_line_search must be strong_wolfe or null, "
                              f"got {self.critic_line_search!r}")
+        if not isinstance(self.critic_centre_inputs, bool):
+            raise ValueError(f"{prefix}critic_centre_inputs must be true or false, "
+                             f"got {self.critic_centre_inputs!r}")
 
 
 def explained_variance(mse: float, target: torch.Tensor) -> float:
@@ -331,6 +339,8 @@ class CPOUpdate:
         # a critic with output normalisation (connav_rl.models.ValueNet) is fitted on
         # standardised targets: the same minimiser, a well-scaled problem for L-BFGS
         net = getattr(critic, "module", None)
+        if cfg.critic_centre_inputs and hasattr(net, "centre_inputs"):
+            net.centre_inputs(inputs.get(critic.in_keys[0]))
         scale = net.renormalize(target) if hasattr(net, "renormalize") else 1.0
 
         def closure() -> torch.Tensor:

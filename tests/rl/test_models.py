@@ -342,6 +342,68 @@ def test_renormalize_keeps_every_value_and_moves_the_output_buffers():
         assert scale == pytest.approx(max(float(targets.std()), 1.0)) == float(net.out_scale)
 
 
+def test_centre_inputs_keeps_every_value_and_moves_each_centre_to_its_layers_mean_input():
+    torch.manual_seed(0)
+    cfg = EnvConfig(n_robots=3)
+    net = ValueNet(cfg).double()
+    widths = [cfg.obs_dim, *ModelConfig().value_hidden]
+    assert [c.shape[0] for c in net.centres()] == widths
+    assert all(not c.any() for c in net.centres())  # the paper's plain MLP
+    probe = torch.rand(64, cfg.obs_dim, dtype=torch.float64) * 3
+    for batch in (torch.rand(2, 50, cfg.obs_dim, dtype=torch.float64) * 5 + 1,
+                  torch.rand(300, cfg.obs_dim, dtype=torch.float64)):
+        before = net(probe)
+        net.centre_inputs(batch)
+        torch.testing.assert_close(net(probe), before, rtol=1e-12, atol=1e-10)
+        # by hand, through the layers of the plain Sequential: each linear layer's mean input
+        x = (batch * net.scaler.scale).reshape(-1, cfg.obs_dim)
+        for layer, centre in zip(net.linear_layers, net.centres()):
+            torch.testing.assert_close(centre, x.mean(0), rtol=0, atol=1e-12)
+            x = torch.tanh(layer(x - centre))
+
+
+def test_a_state_dict_without_centres_loads_as_the_plain_mlp():
+    torch.manual_seed(0)
+    cfg = EnvConfig(n_robots=3)
+    old = ValueNet(cfg)
+    state = {k: v for k, v in old.state_dict().items() if not k.startswith("centre")}  # saved before them
+    assert set(old.state_dict()) - set(state) == {"centre0", "centre1", "centre2"}
+    new = ValueNet(cfg)
+    new.centre_inputs(torch.rand(16, cfg.obs_dim) + 1)
+    new.load_state_dict(state)  # strict
+    obs = torch.rand(16, cfg.obs_dim)
+    assert all(not c.any() for c in new.centres()) and torch.equal(new(obs), old(obs))
+
+
+def test_a_fit_on_raw_inputs_moves_the_first_layer_along_their_mean_and_a_centred_one_does_not(one_torch_thread):
+    """The gradient of Eq. (11) by the first layer's weights is ``sum_i delta_i x_i^T``: with
+    inputs of mean m, ``(sum_i delta_i) m`` is nearly all of it and every row moves along m;
+    with centred inputs that term is 0 and what is left along m is the inputs' own spread
+    (docs/DECISIONS.md, section 27)."""
+    from connav_rl.objectives.cpo import CPOLoss
+    from connav_rl.objectives.cpo_update import CPOUpdate
+
+    cfg = EnvConfig(n_robots=3)
+    obs = torch.rand(256, 3, cfg.obs_dim) * 0.5 + 0.5  # a common mean far from 0, as the lidar's
+    td = TensorDict({OBS_KEY: obs}, batch_size=[256])
+    target = 5 * torch.tanh(4 * (obs[..., :1] - 0.75)) + 3
+    along_mean = {}
+    for centre in (False, True):
+        torch.manual_seed(0)
+        critic = make_critic(cfg, "state_value")
+        update = CPOUpdate(CPOLoss(make_actor(cfg), critic, constrained=False, lambda_e=0.0),
+                           critic_iters=1, critic_line_search=None, critic_centre_inputs=centre)
+        net = critic.module
+        mean = (obs * net.scaler.scale).reshape(-1, cfg.obs_dim).mean(0)
+        w0 = net.mlp[0].weight.detach().clone()
+        update.fit_critic(critic, STATE_VALUE_KEY, target, td)
+        if centre:
+            torch.testing.assert_close(net.centre0, mean)
+        step = net.mlp[0].weight.detach() - w0  # one plain L-BFGS step: minus the gradient, scaled
+        along_mean[centre] = float((step @ (mean / mean.norm())).norm() / step.norm())
+    assert along_mean[True] < 0.1 and along_mean[False] > 0.99, along_mean
+
+
 def test_lbfgs_fit_explains_large_offset_returns(one_torch_thread):
     """Returns of mean 60 and std 20 (the scale of real connav returns): the critic must fit
     them, not collapse to a constant (what the unnormalised fit did)."""

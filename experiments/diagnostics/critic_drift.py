@@ -2,7 +2,9 @@
 
 Usage (repository root): ``python experiments/diagnostics/critic_drift.py
 results/runs_lambda2_warm_d002_le01_2m/cpo_bc_n3_s0 [--batches 16] [--held-out 4] [--passes 6]
-[--tag T]`` writes ``results/diagnostics/critic_drift_[<T>_]<run name>.json``.
+[--tag T]`` writes ``results/diagnostics/critic_drift_[<T>_]<run name>.json``; ``--trained-only
+<run> [<run> ...]`` measures the first part alone for each run (on ``--held-out`` batches) and
+writes ``results/diagnostics/critic_saturation[_<T>].json``.
 
 Two parts, both on batches of the run's final policy (training maps, the run's config):
 
@@ -64,43 +66,69 @@ def hidden_stats(net, obs) -> list[dict]:
     return stats
 
 
+CRITICS = {"value": ("critic_network", "state_value", ("agents", "state_value"), ("agents", "value_target")),
+           "cost_value": ("cost_critic_network", "cost_value", ("agents", "cost_value"),
+                          ("agents", "cost_value_target"))}
+"""Each critic of a `CPOLoss`: its attribute, `make_critic` kind, value key and Eq. (11) target key."""
+
+
+def trained_stats(loss, held) -> dict:
+    """The ``trained`` part for V and V_c of ``loss`` on the batches ``held`` (``[B, T]`` with targets)."""
+    import torch
+    from trained_run import centred_explained_variance  # this directory is on sys.path
+
+    obs = held.get(OBS_KEY).reshape(-1, held.get(OBS_KEY).shape[-1])
+    out = {}
+    for name, (attr, _, vkey, tkey) in CRITICS.items():
+        with torch.no_grad():
+            pred = loss._values(getattr(loss, attr), vkey, held)
+        out[name] = {"layers": hidden_stats(getattr(loss, attr).module, obs), "output_std": float(pred.std()),
+                     "target_std": float(held.get(tkey).std()),
+                     "ev_held_out": centred_explained_variance(pred, held.get(tkey))}
+    return out
+
+
 def main() -> None:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run")
+    parser.add_argument("runs", nargs="+")
     parser.add_argument("--batches", type=int, default=16)
     parser.add_argument("--held-out", type=int, default=4)
     parser.add_argument("--passes", type=int, default=6)
+    parser.add_argument("--trained-only", action="store_true", help="the run's own critics alone, no replay")
     parser.add_argument("--tag", default="")
     args = parser.parse_args()
     for name in ("batches", "held_out", "passes"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.trained_only and len(args.runs) != 1:
+        parser.error(f"the replay takes one run, got {len(args.runs)} (--trained-only takes several)")
+    import torch
     from trained_run import centred_explained_variance, fresh_batches, load_run  # this directory is on sys.path
 
-    run = Path(args.run)
+    if args.trained_only:
+        out = {"held_out": args.held_out, "runs": {}}
+        for run in args.runs:
+            cfg, env, loss, _, _ = load_run(run, 4545)
+            held = torch.cat(fresh_batches(cfg, env, loss, args.held_out), 0)
+            out["runs"][run] = trained_stats(loss, held)
+            print(run, json.dumps(out["runs"][run]), flush=True)
+        target = OUT_DIR / f"critic_saturation{'_' + args.tag if args.tag else ''}.json"
+        target.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {target}")
+        return
+    run = Path(args.runs[0])
     cfg, env, loss, update, _ = load_run(run, 4545)
-    import torch
-
     from connav_rl.models import make_critic
-    from connav_rl.objectives.cpo import CONNAV_KEYS
 
     batches = fresh_batches(cfg, env, loss, args.batches + args.held_out)
     fit_batches, held = batches[:args.batches], torch.cat(batches[args.batches:], 0)
     held_obs = held.get(OBS_KEY).reshape(-1, held.get(OBS_KEY).shape[-1])
-    critics = {"value": ("critic_network", "state_value", CONNAV_KEYS["value"], CONNAV_KEYS["value_target"]),
-               "cost_value": ("cost_critic_network", "cost_value", CONNAV_KEYS["cost_value"],
-                              CONNAV_KEYS["cost_value_target"])}
+    critics = CRITICS
     out = {"run": str(run), "batches": args.batches, "held_out": args.held_out, "passes": args.passes,
-           "trained": {}, "replay": {}}
-    for name, (attr, _, vkey, tkey) in critics.items():
-        net = getattr(loss, attr).module
-        with torch.no_grad():
-            pred = loss._values(getattr(loss, attr), vkey, held)
-        out["trained"][name] = {"layers": hidden_stats(net, held_obs), "output_std": float(pred.std()),
-                                "target_std": float(held.get(tkey).std()),
-                                "ev_held_out": centred_explained_variance(pred, held.get(tkey))}
-        print(name, "trained", json.dumps(out["trained"][name]), flush=True)
+           "trained": trained_stats(loss, held), "replay": {}}
+    for name, stats in out["trained"].items():
+        print(name, "trained", json.dumps(stats), flush=True)
     trained = {attr: getattr(loss, attr) for attr, *_ in critics.values()}
     for recipe in ("plain", "centred"):
         update.critic_centre_inputs = recipe == "centred"

@@ -763,6 +763,25 @@ def test_a_pooled_cost_decides_the_step_logs_both_estimates_and_survives_resume(
     assert "train/J_c_window" not in _rows(plain)[0]
 
 
+def test_centred_critic_inputs_reach_the_fits_and_leave_the_first_step_alone(tmp_path, expert_path):
+    base = ["algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
+            "progress=false", f"total_frames={2 * FPB}"]
+    runs = {}
+    for centre in (False, True):
+        run_dir = tmp_path / f"centre_{centre}"
+        training.run(_compose(*base, f"algo.critic_centre_inputs={str(centre).lower()}"), run_dir)
+        state = torch.load(run_dir / "checkpoint.pt", weights_only=True)["loss"]
+        centres = {k: v for k, v in state.items() if ".centre" in k}
+        assert len(centres) == 6  # three linear layers in each of V and V_c
+        assert all(bool(v.any()) == centre for v in centres.values()), centre
+        runs[centre] = _rows(run_dir)
+    # centring keeps every output, so the first update's advantages, step and the second batch
+    # are those of the plain fit; the critics fitted after the first update are not
+    assert [r["train/J_c"] for r in runs[True]] == pytest.approx([r["train/J_c"] for r in runs[False]])
+    assert runs[True][0]["train/ev_cost_critic"] == pytest.approx(runs[False][0]["train/ev_cost_critic"])
+    assert runs[True][1]["train/ev_critic"] != pytest.approx(runs[False][1]["train/ev_critic"])
+
+
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5",

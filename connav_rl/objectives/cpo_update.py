@@ -123,9 +123,6 @@ class CPOUpdateConfig:
             critic on its mean over the batch (`connav_rl.models.ValueNet.centre_inputs`,
             output-preserving; experimental, ``docs/DECISIONS.md`` section 27); off, the
             paper's plain MLP.
-        critic_l2: experimental, 0 (the paper's Eq. 11 alone) by default: each fit minimises
-            Eq. (11) on the standardised targets plus ``critic_l2`` times the sum of the
-            squares of the critic's parameters (``docs/DECISIONS.md`` section 27).
     """
 
     max_kl: float = 0.01
@@ -144,7 +141,6 @@ class CPOUpdateConfig:
     critic_history: int = 10
     critic_line_search: str | None = "strong_wolfe"
     critic_centre_inputs: bool = False
-    critic_l2: float = 0.0
 
     def validate(self, prefix: str = "") -> None:
         """Range checks.
@@ -175,8 +171,6 @@ class CPOUpdateConfig:
         if self.critic_line_search not in ("strong_wolfe", None):
             raise ValueError(f"{prefix}critic_line_search must be strong_wolfe or null, "
                              f"got {self.critic_line_search!r}")
-        if not (self.critic_l2 >= 0 and math.isfinite(self.critic_l2)):
-            raise ValueError(f"{prefix}critic_l2 must be >= 0 and finite, got {self.critic_l2!r}")
         if not isinstance(self.critic_centre_inputs, bool):
             raise ValueError(f"{prefix}critic_centre_inputs must be true or false, "
                              f"got {self.critic_centre_inputs!r}")
@@ -330,11 +324,10 @@ class CPOUpdate:
 
     def fit_critic(self, critic: TensorDictModule, key: NestedKey, target: torch.Tensor,
                    tensordict: TensorDictBase) -> tuple[float, float]:
-        """Minimise Eq. (11) by L-BFGS (step size ``critic_lr``), plus ``critic_l2``'s penalty.
+        """Minimise Eq. (11) by L-BFGS (step size ``critic_lr``).
 
         Returns:
-            The loss before the fit (with the penalty where ``critic_l2`` > 0) and Eq. (11)'s
-            after it.
+            The loss before and after the fit.
         """
         cfg = self.config
         params = [p for p in critic.parameters() if p.requires_grad]
@@ -353,8 +346,6 @@ class CPOUpdate:
         def closure() -> torch.Tensor:
             optim.zero_grad()
             loss = (critic(inputs).get(key) - target).pow(2).mean() / scale**2  # Eq. (11)
-            if cfg.critic_l2 > 0:  # experimental: a weight decay on the standardised fit
-                loss = loss + cfg.critic_l2 * sum(p.pow(2).sum() for p in params)
             loss.backward()
             return loss
 

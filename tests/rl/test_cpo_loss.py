@@ -143,8 +143,7 @@ def test_settings_have_one_source_the_algo_config_is_the_two_component_configs()
                       lagrangian_lr=0.5, bc_connected_horizon=7, max_kl=0.02, damping=0.2, cg_iters=4,
                       backtrack_coeff=0.5, max_backtracks=3, fvp_subsample=2, fisher="autograd", chunk_size=64,
                       debias_dual=False, recovery_fraction=0.5, infeasible_step="hold", critic_lr=0.2,
-                      critic_iters=3, critic_history=4, critic_line_search=None, critic_centre_inputs=True,
-                      critic_l2=0.5)
+                      critic_iters=3, critic_history=4, critic_line_search=None, critic_centre_inputs=True)
     defaults = AlgoConfig()
     assert all(getattr(algo, f.name) != getattr(defaults, f.name) for f in dataclasses.fields(AlgoConfig)
                if f.name not in own)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import math
 import subprocess
 import sys
@@ -403,37 +402,6 @@ def test_a_fit_on_raw_inputs_moves_the_first_layer_along_their_mean_and_a_centre
         step = net.mlp[0].weight.detach() - w0  # one plain L-BFGS step: minus the gradient, scaled
         along_mean[centre] = float((step @ (mean / mean.norm())).norm() / step.norm())
     assert along_mean[True] < 0.1 and along_mean[False] > 0.99, along_mean
-
-
-def test_critic_l2_adds_the_squared_parameters_to_the_fit(one_torch_thread):
-    """Targets equal to the critic's own values: Eq. (11) is 0 and its gradient too, so a
-    plain fit leaves every parameter where it is, and with critic_l2 the first loss is exactly
-    the penalty and the fit shrinks the parameters."""
-    from connav_rl.objectives.cpo import CPOLoss
-    from connav_rl.objectives.cpo_update import CPOUpdate
-
-    cfg = EnvConfig(n_robots=3)
-    obs = torch.rand(128, 3, cfg.obs_dim)
-    td = TensorDict({OBS_KEY: obs}, batch_size=[128])
-    for l2 in (0.0, 1e-3):
-        torch.manual_seed(0)
-        critic = make_critic(cfg, "state_value")
-        update = CPOUpdate(CPOLoss(make_actor(cfg), critic, constrained=False, lambda_e=0.0), critic_l2=l2)
-        with torch.no_grad():
-            target = critic(td.copy()).get(STATE_VALUE_KEY).clone()
-        # the fit first moves the output buffers (renormalize): the parameters it starts from
-        start = copy.deepcopy(critic)
-        scale = start.module.renormalize(target)
-        norm = sum(float(p.detach().double().pow(2).sum()) for p in start.parameters())
-        before, after = update.fit_critic(critic, STATE_VALUE_KEY, target, td)
-        new_norm = sum(float(p.detach().double().pow(2).sum()) for p in critic.parameters())
-        if l2 == 0:
-            assert before == pytest.approx(0, abs=1e-8) and new_norm == pytest.approx(norm, rel=1e-6)
-        else:  # every value is kept, so the first closure's loss is the penalty alone
-            assert before == pytest.approx(l2 * norm * scale**2, rel=1e-5)
-            assert new_norm < norm and after > 0
-    with pytest.raises(ValueError, match="^critic_l2 must be >= 0 and finite, got -1"):
-        update.critic_l2 = -1
 
 
 def test_lbfgs_fit_explains_large_offset_returns(one_torch_thread):

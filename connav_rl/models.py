@@ -442,6 +442,7 @@ class ValueNet(nn.Module):
             layer.bias.add_(layer.weight @ (m1 - centre))
             centre.copy_(m1)
 
+
 def make_actor(cfg: EnvConfig, model_cfg: ModelConfig | None = None) -> ProbabilisticActor:
     """The shared stochastic policy pi_theta = N(a_mean(o), exp(a_logstd)) as a TorchRL actor.
 

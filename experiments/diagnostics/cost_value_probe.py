@@ -84,7 +84,7 @@ def main() -> None:
     args = parser.parse_args()
     if not 0 < args.held_out < args.batches:
         parser.error(f"--held-out must be in 1..{args.batches - 1} (of --batches {args.batches}), got {args.held_out}")
-    from trained_run import centred_explained_variance, fresh_batches, load_run  # this directory is on sys.path
+    from trained_run import centred_explained_variance, fit_and_held_out, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4343)
@@ -92,10 +92,7 @@ def main() -> None:
 
     from connav_rl.objectives.cpo import CONNAV_KEYS
 
-    batches = fresh_batches(cfg, env, loss, args.batches)
-    n_fit = sum(b.shape[0] for b in batches[:-args.held_out])
-    td = torch.cat(batches, 0)
-    fit, held = td[:n_fit], td[n_fit:]
+    fit, held = fit_and_held_out(cfg, env, loss, args.batches, args.held_out)
     vkey, tkey = CONNAV_KEYS["cost_value"], CONNAV_KEYS["cost_value_target"]
     y_fit, y_held = fit.get(tkey)[..., 0].double(), held.get(tkey)[..., 0].double()
     with torch.no_grad():

@@ -57,6 +57,21 @@ def fresh_batches(cfg, env, loss, n_batches: int) -> list:
     return batches
 
 
+def fit_and_held_out(cfg, env, loss, n_batches: int, held_out: int):
+    """``n_batches`` fresh batches (`fresh_batches`), split into those to fit on and those to test on.
+
+    Returns:
+        ``(fit, held)``: the first ``n_batches - held_out`` batches and the last ``held_out``,
+        each one TensorDict ``[B, T]`` of the batches' env streams concatenated.
+    """
+    import torch
+
+    batches = fresh_batches(cfg, env, loss, n_batches)
+    n_fit = sum(b.shape[0] for b in batches[:-held_out])
+    td = torch.cat(batches, 0)
+    return td[:n_fit], td[n_fit:]
+
+
 def centred_explained_variance(prediction, target) -> float:
     """``1 - Var(target - prediction) / Var(target)`` over all entries (OpenAI baselines' definition).
 

@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--held-out", type=int, default=2)
     args = parser.parse_args()
-    from trained_run import centred_explained_variance, fresh_batches, load_run  # this directory is on sys.path
+    from trained_run import centred_explained_variance, fit_and_held_out, load_run  # this directory is on sys.path
 
     run = Path(args.run)
     cfg, env, loss, update, _ = load_run(run, 4242)
@@ -60,10 +60,7 @@ def main() -> None:
     from connav_env.config import obs_layout
     from connav_rl.objectives.cpo import CONNAV_KEYS
 
-    batches = fresh_batches(cfg, env, loss, args.batches)
-    n_fit = sum(b.shape[0] for b in batches[:-args.held_out])
-    td = torch.cat(batches, 0)
-    fit, held = td[:n_fit], td[n_fit:]
+    fit, held = fit_and_held_out(cfg, env, loss, args.batches, args.held_out)
     vkey, tkey = CONNAV_KEYS["value"], CONNAV_KEYS["value_target"]
     y_fit, y_held = fit.get(tkey)[..., 0].double(), held.get(tkey)[..., 0].double()
     rows = []

@@ -8,7 +8,7 @@ writes ``results/diagnostics/critic_saturation[_<T>].json``.
 
 Two parts, both on batches of the run's final policy (training maps, the run's config):
 
-* ``trained``: the run's own V and V_c on one fresh batch: the share of each hidden layer's
+* ``trained``: the run's own V and V_c on the ``--held-out`` fresh batches: the share of each hidden layer's
   units with ``|tanh| > 0.99`` (``saturated``), the mean over units of each pre-activation's
   offset ``|mean over samples|`` and spread (std over samples), and the std of the output
   against that of the Eq. (11) targets. A layer whose units all sit at +-1 for every input
@@ -124,16 +124,15 @@ def main() -> None:
     batches = fresh_batches(cfg, env, loss, args.batches + args.held_out)
     fit_batches, held = batches[:args.batches], torch.cat(batches[args.batches:], 0)
     held_obs = held.get(OBS_KEY).reshape(-1, held.get(OBS_KEY).shape[-1])
-    critics = CRITICS
     out = {"run": str(run), "batches": args.batches, "held_out": args.held_out, "passes": args.passes,
            "trained": trained_stats(loss, held), "replay": {}}
     for name, stats in out["trained"].items():
         print(name, "trained", json.dumps(stats), flush=True)
-    trained = {attr: getattr(loss, attr) for attr, *_ in critics.values()}
+    trained = {attr: getattr(loss, attr) for attr, *_ in CRITICS.values()}
     for recipe in ("plain", "centred"):
         update.critic_centre_inputs = recipe == "centred"
         torch.manual_seed(cfg.seed)
-        for attr, kind, *_ in critics.values():
+        for attr, kind, *_ in CRITICS.values():
             setattr(loss, attr, make_critic(env.cfg, kind))
         rows = []
         for fit_index in range(args.passes * args.batches):
@@ -141,7 +140,7 @@ def main() -> None:
             update.fit_critics(batch)
             held_now = loss.compute_advantages(held.clone())
             row = {"fit": fit_index + 1}
-            for name, (attr, _, vkey, tkey) in critics.items():
+            for name, (attr, _, vkey, tkey) in CRITICS.items():
                 critic = getattr(loss, attr)
                 with torch.no_grad():
                     pred = loss._values(critic, vkey, held_now)

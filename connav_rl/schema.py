@@ -103,6 +103,9 @@ class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
         cost_window: experimental, off: the CPO step's J_c is that of the last this many
             batches pooled (`connav_rl.training.pooled_cost`), not of its own batch alone;
             1 is the paper's per-batch J_c.
+        critic_batches: experimental, off: V and V_c are fitted on the observations and
+            targets of the last this many batches together (each batch's targets as computed
+            at its own update), not on their own batch alone; 1 is the paper's fit.
     """
 
     name: str = "cpo_bc"
@@ -110,6 +113,7 @@ class AlgoConfig(CPOLossConfig, CPOUpdateConfig):
     bc_pretrain: BCPretrainConfig = field(default_factory=BCPretrainConfig)
     lambda_e_fade: int = 0
     cost_window: int = 1
+    critic_batches: int = 1
 
 
 def validate_algo(algo) -> None:
@@ -217,6 +221,9 @@ def validate_train(cfg) -> None:
                           f"{algo.name} (lambda_e = {algo.lambda_e}) does not have; set algo.lambda_e_fade=0")
     if algo.cost_window < 1:
         raise ConfigError(f"algo.cost_window must be >= 1 (1: each batch's own J_c), got {algo.cost_window}")
+    if algo.critic_batches < 1:
+        raise ConfigError(f"algo.critic_batches must be >= 1 (1: the critics fit their own batch), "
+                          f"got {algo.critic_batches}")
     _check_keys(algo.bc_pretrain, BCPretrainConfig, "algo.bc_pretrain.")
     pre = BCPretrainConfig(**{f.name: algo.bc_pretrain[f.name] for f in fields(BCPretrainConfig)})
     try:

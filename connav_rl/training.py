@@ -268,6 +268,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         cfg = resumed_config(cfg, state["config"], cli_overrides())
         schema.validate_train(cfg)
         kept = rows_to_keep(resumed_from.parent, state["updates"])
+    import torch
     from torchrl.collectors import Collector
 
     from connav_rl import policy_file, runlog
@@ -288,6 +289,10 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     # (J_c, normaliser) of the last algo.cost_window batches, oldest first (pooled_cost)
     cost_window: deque[tuple[float, float]] = deque(maxlen=cfg.algo.cost_window)
     pool_cost = cfg.algo.cost_window > 1 and loss.cost_critic_network is not None
+    # inputs and targets of the last algo.critic_batches batches, the critics' fit data (experimental)
+    critic_data: deque = deque(maxlen=cfg.algo.critic_batches)
+    tk = loss.tensor_keys
+    critic_keys = [*loss.critic_network.in_keys, tk.value_target, tk.cost_value_target]
     # validation state: frames of the last validation, best score, its frames, updates and actor's weights
     val: dict = {"frames": 0, "score": None, "best_frames": None, "best_updates": None, "best_actor": None}
 
@@ -394,7 +399,11 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
                 worker.start()
             t_fit = time.perf_counter()
             try:
-                fitted = update.fit_critics(batch)
+                if critic_data.maxlen > 1:
+                    critic_data.append(batch.select(*critic_keys, strict=False))
+                    fitted = update.fit_critics(torch.cat(list(critic_data), 0))
+                else:
+                    fitted = update.fit_critics(batch)
             finally:
                 time_critics = time.perf_counter() - t_fit
                 if worker is not None:

@@ -134,7 +134,7 @@ def test_settings_have_one_source_the_algo_config_is_the_two_component_configs()
     loss_fields = [f.name for f in dataclasses.fields(CPOLossConfig)]
     own = {f.name for f in dataclasses.fields(AlgoConfig)} - set(loss_fields) - UPDATE_FIELDS
     # the training schedule, not the step
-    assert own == {"name", "frames_per_batch", "bc_pretrain", "lambda_e_fade", "cost_window"}
+    assert own == {"name", "frames_per_batch", "bc_pretrain", "lambda_e_fade", "cost_window", "critic_batches"}
     assert not set(loss_fields) & UPDATE_FIELDS
     # from_config copies every field: a config whose every value differs from the defaults
     algo = AlgoConfig(lambda_e=0.3, constrained=False, cost_limit=0.2, gamma=0.9, gamma_c=0.95,

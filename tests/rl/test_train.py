@@ -782,6 +782,35 @@ def test_centred_critic_inputs_reach_the_fits_and_leave_the_first_step_alone(tmp
     assert runs[True][1]["train/ev_critic"] != pytest.approx(runs[False][1]["train/ev_critic"])
 
 
+def test_critic_batches_fit_the_critics_on_the_last_batches_together(tmp_path, expert_path, monkeypatch):
+    from connav_rl.objectives.cpo_update import CPOUpdate
+
+    seen = []
+    fit = CPOUpdate.fit_critics
+
+    def recording(self, tensordict):
+        seen.append(tensordict.get(("agents", "observation")).clone())
+        return fit(self, tensordict)
+
+    monkeypatch.setattr(CPOUpdate, "fit_critics", recording)
+    base = ["algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
+            "progress=false", f"total_frames={4 * FPB}"]
+    training.run(_compose(*base, "algo.critic_batches=3"), tmp_path / "pooled")
+    pooled, seen[:] = list(seen), []
+    training.run(_compose(*base), tmp_path / "plain")
+    plain = list(seen)
+    # fit k sees batches max(1, k - 2)..k: its own last, the older ones before it
+    assert [x.shape[0] for x in pooled] == [plain[0].shape[0] * m for m in (1, 2, 3, 3)]
+    assert torch.equal(pooled[0], plain[0]) and torch.equal(pooled[1][-plain[1].shape[0]:], plain[1])
+    assert torch.equal(pooled[3], torch.cat([pooled[2][plain[0].shape[0]:], pooled[3][-plain[0].shape[0]:]]))
+    # the first fit is the plain one, so the first step and the second batch are too
+    rows_pooled, rows_plain = _rows(tmp_path / "pooled"), _rows(tmp_path / "plain")
+    assert [r["train/J_c"] for r in rows_pooled[:2]] == pytest.approx([r["train/J_c"] for r in rows_plain[:2]])
+    message = r"^algo\.critic_batches must be >= 1 \(1: the critics fit their own batch\), got 0"
+    with pytest.raises(schema.ConfigError, match=message):
+        schema.validate_train(_compose("algo.critic_batches=0"))
+
+
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):
     cfg = _compose("algo=cpo_bc", f"expert={expert_path}", *TINY, "algo.cost_units=episode",
                    "algo.cost_terminal=end", "algo.debias_dual=false", "algo.recovery_fraction=0.5",

@@ -105,6 +105,36 @@ def pooled_cost(window: Sequence[tuple[float, float]]) -> float:
     return sum(j * n for j, n in window) / total
 
 
+def critic_data_state(data: Sequence[TensorDict]) -> list[dict]:
+    """The critics' fit data of ``algo.critic_batches`` as a checkpoint holds it.
+
+    Args:
+        data: the kept batches, oldest first, each ``[num_envs, T]`` with its critics'
+            inputs and targets.
+
+    Returns:
+        Per batch, ``{"batch_size": [num_envs, T], "tensors": [(key tuple, tensor), ...]}``,
+        plain containers that a weights-only load reads back (`critic_data_from_state`).
+    """
+    return [{"batch_size": list(td.batch_size),
+             "tensors": [(key if isinstance(key, tuple) else (key,), value)
+                         for key, value in td.items(include_nested=True, leaves_only=True)]}
+            for td in data]
+
+
+def critic_data_from_state(state: Sequence[dict]) -> list[TensorDict]:
+    """The batches that `critic_data_state` wrote, oldest first."""
+    from tensordict import TensorDict
+
+    batches = []
+    for row in state:
+        td = TensorDict({}, batch_size=row["batch_size"])
+        for key, value in row["tensors"]:
+            td.set(tuple(key), value)
+        batches.append(td)
+    return batches
+
+
 def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
     """The env, the loss module (holding actor and critics), its Algorithm 1 update and the expert (or None).
 
@@ -291,8 +321,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
     pool_cost = cfg.algo.cost_window > 1 and loss.cost_critic_network is not None
     # inputs and targets of the last algo.critic_batches batches, the critics' fit data (experimental)
     critic_data: deque = deque(maxlen=cfg.algo.critic_batches)
-    tk = loss.tensor_keys
-    critic_keys = [*loss.critic_network.in_keys, tk.value_target, tk.cost_value_target]
+    critic_keys = {key for _, net, _, target in update._critics() for key in (*net.in_keys, target)}
     # validation state: frames of the last validation, best score, its frames, updates and actor's weights
     val: dict = {"frames": 0, "score": None, "best_frames": None, "best_updates": None, "best_actor": None}
 
@@ -312,6 +341,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
         frames, updates, wall = state["frames"], state["updates"], state["wall_time"]
         logger_id = state.get("logger_id")
         cost_window.extend(tuple(pair) for pair in state.get("cost_window", []))
+        critic_data.extend(critic_data_from_state(state.get("critic_data", [])))
         runlog.set_rng_state(state["rng"])
         env.set_seed(cfg.seed + 1_000_003 * updates)  # fresh episodes, reproducibly
         val.update(state.get("validation") or {})
@@ -345,7 +375,8 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
                                       "updates": updates, "wall_time": wall,
                                       "rng": runlog.rng_state(), "config": resolved,
                                       "validation": val, "logger_id": runlog.logger_id(logger),
-                                      "cost_window": [list(pair) for pair in cost_window]})
+                                      "cost_window": [list(pair) for pair in cost_window],
+                                      "critic_data": critic_data_state(critic_data)})
 
     def validation_step() -> None:
         """Validate the current actor; keep it as `BEST_POLICY_FILE` when it beats the best."""
@@ -400,7 +431,7 @@ def run(cfg: DictConfig, run_dir: str | Path) -> dict:
             t_fit = time.perf_counter()
             try:
                 if critic_data.maxlen > 1:
-                    critic_data.append(batch.select(*critic_keys, strict=False))
+                    critic_data.append(batch.select(*critic_keys, strict=True))
                     fitted = update.fit_critics(torch.cat(list(critic_data), 0))
                 else:
                     fitted = update.fit_critics(batch)

@@ -66,6 +66,8 @@ def fit_and_held_out(cfg, env, loss, n_batches: int, held_out: int):
     """
     import torch
 
+    if not 1 <= held_out < n_batches:
+        raise ValueError(f"held_out must be in 1..{n_batches - 1} (n_batches = {n_batches}), got {held_out}")
     batches = fresh_batches(cfg, env, loss, n_batches)
     n_fit = sum(b.shape[0] for b in batches[:-held_out])
     td = torch.cat(batches, 0)

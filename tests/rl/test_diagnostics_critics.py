@@ -73,9 +73,22 @@ def test_hidden_stats_by_hand(drift):
     obs = torch.rand(40, cfg.obs_dim)
     net.centre_inputs(obs + 1)
     stats = drift.hidden_stats(net, obs)
-    with torch.no_grad():
-        z = net.mlp[0](net.scaler(obs) - net.centre0)  # the first layer's pre-activation, by hand
+    with torch.no_grad():  # the two hidden layers' pre-activations, by hand through the Sequential
+        z1 = net.mlp[0](net.scaler(obs) - net.centre0)
+        z2 = net.mlp[2](torch.tanh(z1) - net.centre1)
     assert len(stats) == 2
-    assert stats[0]["saturated"] == pytest.approx(float((torch.tanh(z).abs() > 0.99).double().mean()))
-    assert stats[0]["offset"] == pytest.approx(float(z.mean(0).abs().mean()), rel=1e-6)
-    assert stats[0]["spread"] == pytest.approx(float(z.std(0).mean()), rel=1e-6)
+    for stat, z in zip(stats, (z1, z2)):
+        assert stat["saturated"] == pytest.approx(float((torch.tanh(z).abs() > 0.99).double().mean()))
+        assert stat["offset"] == pytest.approx(float(z.mean(0).abs().mean()), rel=1e-6)
+        assert stat["spread"] == pytest.approx(float(z.std(0).mean()), rel=1e-6)
+    # a layer driven far from 0 saturates: every unit-sample of the first layer
+    with torch.no_grad():
+        net.mlp[0].bias.fill_(50.0)
+    assert drift.hidden_stats(net, obs)[0]["saturated"] == 1.0
+
+
+@pytest.mark.parametrize("held_out", [0, 4, -1])
+def test_a_split_without_batches_on_one_side_is_refused_before_any_collection(held_out):
+    trained_run = _load("trained_run")
+    with pytest.raises(ValueError, match=rf"^held_out must be in 1\.\.3 \(n_batches = 4\), got {held_out}$"):
+        trained_run.fit_and_held_out(None, None, None, n_batches=4, held_out=held_out)

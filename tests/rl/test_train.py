@@ -785,30 +785,58 @@ def test_centred_critic_inputs_reach_the_fits_and_leave_the_first_step_alone(tmp
 def test_critic_batches_fit_the_critics_on_the_last_batches_together(tmp_path, expert_path, monkeypatch):
     from connav_rl.objectives.cpo_update import CPOUpdate
 
+    keys = [("agents", "observation"), ("agents", "value_target"), ("agents", "cost_value_target")]
     seen = []
     fit = CPOUpdate.fit_critics
 
     def recording(self, tensordict):
-        seen.append(tensordict.get(("agents", "observation")).clone())
+        seen.append([tensordict.get(key).clone() for key in keys])
         return fit(self, tensordict)
 
     monkeypatch.setattr(CPOUpdate, "fit_critics", recording)
     base = ["algo=cpo_bc", f"expert={expert_path}", *TINY, "validation.every=0", "logger=none",
-            "progress=false", f"total_frames={4 * FPB}"]
-    training.run(_compose(*base, "algo.critic_batches=3"), tmp_path / "pooled")
+            "progress=false", "checkpoint_every=1"]
+    training.run(_compose(*base, f"total_frames={4 * FPB}", "algo.critic_batches=3"), tmp_path / "pooled")
     pooled, seen[:] = list(seen), []
-    training.run(_compose(*base), tmp_path / "plain")
-    plain = list(seen)
-    # fit k sees batches max(1, k - 2)..k: its own last, the older ones before it
-    assert [x.shape[0] for x in pooled] == [plain[0].shape[0] * m for m in (1, 2, 3, 3)]
-    assert torch.equal(pooled[0], plain[0]) and torch.equal(pooled[1][-plain[1].shape[0]:], plain[1])
-    assert torch.equal(pooled[3], torch.cat([pooled[2][plain[0].shape[0]:], pooled[3][-plain[0].shape[0]:]]))
-    # the first fit is the plain one, so the first step and the second batch are too
+    training.run(_compose(*base, f"total_frames={2 * FPB}"), tmp_path / "plain")
+    plain, seen[:] = list(seen), []
+    n = plain[0][0].shape[0]  # the num_envs rows of one batch
+    # fit k sees batches max(1, k - 2)..k, oldest first, each with the targets of its own update
+    assert [fit_data[0].shape[0] for fit_data in pooled] == [n, 2 * n, 3 * n, 3 * n]
+    for new, old in zip(pooled[3], pooled[2]):
+        torch.testing.assert_close(new[:2 * n], old[n:], rtol=0, atol=0)
+    # the first fit is the plain one, so the first step and the second batch are too: the
+    # second fit holds the plain run's first two batches, inputs and targets
+    for k, (pooled_x, x0, x1) in enumerate(zip(pooled[1], plain[0], plain[1])):
+        torch.testing.assert_close(pooled_x, torch.cat([x0, x1]), rtol=0, atol=0, msg=keys[k])
     rows_pooled, rows_plain = _rows(tmp_path / "pooled"), _rows(tmp_path / "plain")
-    assert [r["train/J_c"] for r in rows_pooled[:2]] == pytest.approx([r["train/J_c"] for r in rows_plain[:2]])
+    assert [r["train/J_c"] for r in rows_pooled[:2]] == pytest.approx([r["train/J_c"] for r in rows_plain])
+    # a resumed run fits on the batches the checkpoint kept, then on its own
+    training.run(_compose(*base, f"total_frames={5 * FPB}", "algo.critic_batches=3",
+                          f"resume={tmp_path / 'pooled'}"), tmp_path / "pooled")
+    (resumed,) = seen
+    assert resumed[0].shape[0] == 3 * n
+    for new, old in zip(resumed, pooled[3]):
+        torch.testing.assert_close(new[:2 * n], old[n:], rtol=0, atol=0)
     message = r"^algo\.critic_batches must be >= 1 \(1: the critics fit their own batch\), got 0"
     with pytest.raises(schema.ConfigError, match=message):
         schema.validate_train(_compose("algo.critic_batches=0"))
+
+
+def test_critic_data_survives_the_checkpoint_format():
+    td = TensorDict({"agents": TensorDict({"observation": torch.rand(4, 5, 3, 7)}, batch_size=[4, 5, 3]),
+                     "x": torch.rand(4, 5)}, batch_size=[4, 5])
+    state = training.critic_data_state([td, td * 2])
+    buffer = io.BytesIO()
+    torch.save({"critic_data": state}, buffer)
+    buffer.seek(0)
+    back = training.critic_data_from_state(torch.load(buffer, weights_only=True)["critic_data"])
+    assert len(back) == 2 and back[0].batch_size == td.batch_size
+    for restored, original in zip(back, [td, td * 2]):
+        assert set(restored.keys(True, True)) == {("agents", "observation"), "x"}
+        for key in restored.keys(True, True):
+            assert torch.equal(restored.get(key), original.get(key)), key
+    assert training.critic_data_from_state(training.critic_data_state([])) == []
 
 
 def test_constraint_options_reach_the_loss_and_the_update_log_on_the_real_env(tmp_path, expert_path):

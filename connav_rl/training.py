@@ -113,26 +113,17 @@ def critic_data_state(data: Sequence[TensorDict]) -> list[dict]:
             inputs and targets.
 
     Returns:
-        Per batch, ``{"batch_size": [num_envs, T], "tensors": [(key tuple, tensor), ...]}``,
-        plain containers that a weights-only load reads back (`critic_data_from_state`).
+        Per batch, ``{"batch_size": [num_envs, T], "tensors": TensorDict.to_dict()}``, plain
+        nested dicts of tensors that a weights-only load reads back (`critic_data_from_state`).
     """
-    return [{"batch_size": list(td.batch_size),
-             "tensors": [(key if isinstance(key, tuple) else (key,), value)
-                         for key, value in td.items(include_nested=True, leaves_only=True)]}
-            for td in data]
+    return [{"batch_size": list(td.batch_size), "tensors": td.to_dict()} for td in data]
 
 
 def critic_data_from_state(state: Sequence[dict]) -> list[TensorDict]:
     """The batches that `critic_data_state` wrote, oldest first."""
     from tensordict import TensorDict
 
-    batches = []
-    for row in state:
-        td = TensorDict({}, batch_size=row["batch_size"])
-        for key, value in row["tensors"]:
-            td.set(tuple(key), value)
-        batches.append(td)
-    return batches
+    return [TensorDict.from_dict(row["tensors"], batch_size=row["batch_size"]) for row in state]
 
 
 def build(cfg: DictConfig) -> tuple[ConnavEnv, CPOLoss, CPOUpdate, object]:
